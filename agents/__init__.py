@@ -1,0 +1,1 @@
+"""What an agent is: its network, its world, its graph and its one batched step."""

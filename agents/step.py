@@ -1,0 +1,92 @@
+"""ONE batched agent step, shared by every driver (trainer, evaluator, agent process, replay).
+
+Rows are ordered (group, local agent): a driver holding all N agents of B·R episodes uses
+groups = B·R and local = N; an agent process holding one agent uses groups = B·R and local = 1.
+Messages arrive as an inbox (groups, K, n_m) with a mixing matrix (local, K) whose row l holds
+1/in-degree at the in-neighbours of local agent l, so d̄ = mix @ decoder(inbox) in both cases.
+
+The step is split so that a driver can batch the part that depends only on the pose over time:
+  perceive(net, obs, pose)                     -> percept  (b and λ on the gates; no recurrence)
+  step(net, state, percept, inbox, mix)        -> state', message, logits
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from agents.net import AgentNet
+
+
+class AgentState(NamedTuple):
+    """LSTM states of the belief (h, c) and decision (hd, cd) cells, each (rows, n)."""
+
+    h: torch.Tensor
+    c: torch.Tensor
+    hd: torch.Tensor
+    cd: torch.Tensor
+
+
+class StepOut(NamedTuple):
+    state: AgentState
+    message: torch.Tensor  # (rows, n_m): the message this agent sends at the next step
+    logits: torch.Tensor | None  # (rows, actions), None when the decision cell was skipped
+
+
+def initial_state(rows: int, hidden: int, device: torch.device | str = "cpu") -> AgentState:
+    z = torch.zeros(rows, hidden, device=device)
+    return AgentState(z, z, z, z)
+
+
+def zero_inbox(groups: int, senders: int, message: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """m(0) = 0: the inbox of step 0, so step 0 waits for nobody."""
+    return torch.zeros(groups, senders, message, device=device)
+
+
+def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool = True) -> torch.Tensor:
+    """The pose-only part of a step: b and λ, already projected onto the LSTM gates.
+
+    obs (rows, C, f, f), normalised pose (rows, 2) -> (rows, 4n), or (rows, 8n) with the decision
+    cell's gates too. Only this part depends on the observation, so a driver that knows the poses
+    in advance (random walks, replay) computes it for all T steps in one batch.
+    """
+    b_lam = torch.cat([net.features(obs), net.pose(pose)], dim=1)
+    cells = (net.belief, net.decision) if decide else (net.belief,)
+    if not decide:
+        return F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
+    weight = torch.cat([cell.percept_weight for cell in cells], dim=0)
+    bias = torch.cat([cell.bias for cell in cells], dim=0)
+    return F.linear(b_lam, weight, bias)
+
+
+def mix_messages(net: AgentNet, inbox: torch.Tensor, mix: torch.Tensor) -> torch.Tensor:
+    """d̄ for every (group, local agent) row: decode each inbox message, average over in-neighbours."""
+    decoded = net.decoder(inbox)  # (G, K, n)
+    mixed = torch.matmul(mix, decoded)  # (G, L, n)
+    return mixed.reshape(-1, mixed.shape[-1])
+
+
+def step(
+    net: AgentNet,
+    state: AgentState,
+    percept: torch.Tensor,
+    inbox: torch.Tensor,
+    mix: torch.Tensor,
+    decide: bool = True,
+) -> StepOut:
+    """Advance every row by one step. `decide=False` skips the decision cell (random walks)."""
+    four_n = 4 * net.cfg.hidden
+    dbar = mix_messages(net, inbox, mix)
+    h, c = net.belief(percept[:, :four_n], dbar, state.h, state.c)
+    if decide:
+        hd, cd = net.decision(percept[:, four_n:], dbar, state.hd, state.cd)
+        logits = net.policy(hd)
+    else:
+        hd, cd, logits = state.hd, state.cd, None
+    return StepOut(AgentState(h, c, hd, cd), net.message(h), logits)
+
+
+def predict(net: AgentNet, state: AgentState) -> torch.Tensor:
+    """q_i = predict(c_i(T)): each agent's class scores (rows, M), before consensus."""
+    return net.predict(state.c)

@@ -1,0 +1,156 @@
+"""The `maic` command: train, eval and show (the swarm's commands come with deploy/swarm.py).
+
+Every `maic train` flag is a TrainConfig field (learner/config.py), default included.
+Errors a user can fix (a bad graph file, a missing dataset, a bad checkpoint) print one line
+and exit 2, without a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from dataclasses import MISSING, fields
+from pathlib import Path
+from typing import Sequence
+
+from agents.data import DataError
+from agents.graph import GraphError
+from learner.checkpoint import CheckpointError
+from learner.config import TrainConfig
+
+USER_ERRORS = (DataError, GraphError, CheckpointError, ValueError, FileNotFoundError)
+
+
+def add_config_flags(parser: argparse.ArgumentParser, cls=TrainConfig, only: Sequence[str] | None = None) -> None:
+    """One flag per dataclass field: --batch-size for batch_size, --no-X for booleans."""
+    for f in fields(cls):
+        if only is not None and f.name not in only:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not MISSING else None
+        help_ = f"{f.metadata.get('help', '')} (default: {default})"
+        if f.type in (bool, "bool"):
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__, str)
+            parser.add_argument(flag, dest=f.name, type=kind, default=default, help=help_)
+
+
+def config_from_args(args: argparse.Namespace, cls=TrainConfig):
+    names = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in vars(args).items() if k in names})
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from learner.train import describe, train
+
+    cfg = config_from_args(args)
+    print(f"maic train: {describe(cfg)} -> {cfg.out}", file=sys.stderr)
+
+    def report(row):
+        parts = [f"epoch {row['epoch']} (stage {row['stage']})", f"{row['images_per_s']:.0f} img/s"]
+        parts += [f"{k[5:]} {100 * v:.2f}%" for k, v in row.items() if k.startswith("test_")]
+        print("  " + ", ".join(parts), file=sys.stderr, flush=True)
+
+    path = train(cfg, resume=args.resume, on_epoch=report)
+    print(path)
+    return 0
+
+
+def _load_for_eval(args):
+    from agents.data import load_dataset
+    from agents.graph import load_graph
+    from learner.checkpoint import load_model
+
+    net, ckpt = load_model(args.checkpoint)
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    data_dir = args.data_dir or cfg.data_dir or None
+    test = load_dataset(cfg.dataset, False, data_dir, download=True).subset(args.test_subset)
+    graph = load_graph(args.graph or cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
+    return net, cfg, test, graph.mix_matrix()
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from learner.evaluate import evaluate
+
+    net, cfg, test, mix = _load_for_eval(args)
+    wcfg = cfg.world_config()
+    results = {}
+    for policy in args.policies.split(","):
+        ev = evaluate(net, test.images, test.labels, mix, wcfg, cfg.agents, policy, seed=args.seed, communicate=cfg.communicate)
+        results[policy] = ev
+        print(f"{policy:8s} test accuracy {100 * ev.accuracy:.2f}% on {len(test)} images")
+    if args.predictions:
+        ev = results.get("greedy") or evaluate(net, test.images, test.labels, mix, wcfg, cfg.agents, "greedy", seed=args.seed,
+                                               communicate=cfg.communicate)
+        write_predictions(args.predictions, test.labels.tolist(), ev.predicted.tolist())
+        print(f"predictions: {args.predictions}", file=sys.stderr)
+    return 0
+
+
+def write_predictions(path: str | Path, labels: Sequence[int], predicted: Sequence[int]) -> None:
+    """The CSV `index,label,predicted`, one row per test image (shared with `maic swarm --eval`)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        out = csv.writer(fh)
+        out.writerow(["index", "label", "predicted"])
+        out.writerows((i, int(l), int(p)) for i, (l, p) in enumerate(zip(labels, predicted)))
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from deploy.show import show
+
+    net, cfg, test, mix = _load_for_eval(args)
+    first = args.first
+    path = show(net, test.images[first : first + args.count], test.labels[first : first + args.count], mix, cfg.world_config(),
+                cfg.agents, args.out or Path(args.checkpoint).with_name("show.png"), args.policy, args.seed, cfg.communicate)
+    print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="maic", description="multi-agent image classification (Mousavi et al., IROS 2019)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="two-stage training: random walks, then the policy")
+    add_config_flags(p)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.set_defaults(func=cmd_train)
+
+    def eval_flags(q):
+        q.add_argument("checkpoint", help="a checkpoint written by maic train")
+        q.add_argument("--data-dir", default="", help="dataset folder (default: the checkpoint's, $MAIC_DATA_DIR, ~/.cache/maic/data)")
+        q.add_argument("--test-subset", type=int, default=0, help="first K test images only (0 = all)")
+        q.add_argument("--graph", default="", help="override the checkpoint's communication graph")
+        q.add_argument("--seed", type=int, default=0, help="seed of random initial poses and sampled actions")
+
+    p = sub.add_parser("eval", help="test accuracy of a checkpoint")
+    eval_flags(p)
+    p.add_argument("--policies", default="greedy,sample", help="comma-separated: greedy, sample, uniform")
+    p.add_argument("--predictions", default="", help="write index,label,predicted (greedy) for every test image")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("show", help="PNG of agents' windows and paths over test images")
+    eval_flags(p)
+    p.add_argument("--out", default="", help="PNG path (default: show.png beside the checkpoint)")
+    p.add_argument("--count", type=int, default=8, help="number of test images")
+    p.add_argument("--first", type=int, default=0, help="index of the first test image")
+    p.add_argument("--policy", default="greedy", help="greedy, sample or uniform")
+    p.set_defaults(func=cmd_show)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except USER_ERRORS as exc:
+        print(f"maic: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("maic: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

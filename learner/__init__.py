@@ -1,0 +1,1 @@
+"""Turning experience into weights: rollouts, the generalized policy gradient, the trainer."""

@@ -1,0 +1,59 @@
+"""Test-set evaluation: one rollout per image, with the greedy, sampled or random-walk policy."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from agents import world
+from agents.config import WorldConfig
+from agents.net import AgentNet
+from learner.rollout import rollout
+
+EVAL_POLICIES = ("greedy", "sample", "uniform")
+
+
+@dataclass
+class Evaluation:
+    accuracy: float
+    predicted: torch.Tensor  # (K,) class per image
+    poses0: torch.Tensor  # (K, N, 2) the initial poses used
+
+
+def eval_poses(cfg: WorldConfig, count: int, agents: int, height: int, width: int, seed: int) -> torch.Tensor:
+    """Initial poses for evaluation; random layouts draw them from `seed`, so runs compare."""
+    gen = torch.Generator().manual_seed(seed)
+    return world.initial_poses(cfg.layout, count, agents, height, width, cfg.window, gen)
+
+
+@torch.no_grad()
+def evaluate(
+    net: AgentNet,
+    images: torch.Tensor,
+    labels: torch.Tensor,
+    mix: torch.Tensor,
+    cfg: WorldConfig,
+    agents: int,
+    policy: str = "greedy",
+    batch: int = 2000,
+    seed: int = 0,
+    communicate: bool = True,
+    poses0: torch.Tensor | None = None,
+) -> Evaluation:
+    """Accuracy of argmax q̄ over `images`; `seed` fixes random initial poses and sampled actions."""
+    _, _, H, W = images.shape
+    if poses0 is None:
+        poses0 = eval_poses(cfg, len(images), agents, H, W, seed)
+    gen = torch.Generator(device=images.device).manual_seed(seed + 1)
+    was_training = net.training
+    net.eval()
+    predicted = []
+    for start in range(0, len(images), batch):
+        imgs = images[start : start + batch]
+        p0 = poses0[start : start + batch, None].to(images.device)
+        out = rollout(net, imgs, p0, mix, cfg, policy, generator=gen, communicate=communicate)
+        predicted.append(out.q_bar[:, 0].argmax(-1).cpu())
+    net.train(was_training)
+    pred = torch.cat(predicted) if predicted else torch.zeros(0, dtype=torch.long)
+    acc = (pred == labels.cpu()).float().mean().item() if len(pred) else float("nan")
+    return Evaluation(acc, pred, poses0)

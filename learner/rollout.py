@@ -1,0 +1,130 @@
+"""Batched episodes over (images × rollouts × agents), calling agents/step.py once per time step.
+
+Rows are ordered (image, rollout, agent), so a (B·R·N, …) tensor views as (B, R, N, …) for free.
+Agents observe T windows and make T−1 moves (the move after the last observation could not
+change the prediction, so it is neither taken nor counted in log p).
+
+Policies:
+  uniform   random walk, actions uniform (stage 1); poses are known up front, so the feature CNN
+            runs once over all T steps and the decision cell is skipped
+  sample    actions drawn from π (stage 2 training, sampled evaluation)
+  greedy    argmax π (evaluation)
+  replay    recorded actions (the learner's replay): poses known up front, log p of those actions
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from agents import step as agent_step
+from agents import world
+from agents.config import WorldConfig
+from agents.net import AgentNet
+
+POLICIES = ("uniform", "sample", "greedy", "replay")
+
+
+class Rollout(NamedTuple):
+    q: torch.Tensor  # (B, R, N, M) each agent's prediction
+    q_bar: torch.Tensor  # (B, R, M) the exact average of the q_i
+    log_prob: torch.Tensor  # (B, R) Σ over agents and moves of log π(a); zeros for uniform
+    actions: torch.Tensor  # (T−1, B, R, N) long
+    poses: torch.Tensor  # (T, B, R, N, 2) long: the pose of every observation
+    messages: torch.Tensor | None  # (T, B, R, N, n_m) messages sent after each step, when recorded
+
+
+def trajectory_poses(poses0: torch.Tensor, actions: torch.Tensor, cfg: WorldConfig, height: int, width: int) -> torch.Tensor:
+    """All T poses (T, rows, 2) from initial poses (rows, 2) and actions (T−1, rows)."""
+    poses = [poses0]
+    for a in actions:
+        poses.append(world.move(poses[-1], a, cfg.move, height, width, cfg.window))
+    return torch.stack(poses)
+
+
+def rollout(
+    net: AgentNet,
+    images: torch.Tensor,
+    poses0: torch.Tensor,
+    mix: torch.Tensor,
+    cfg: WorldConfig,
+    policy: str = "sample",
+    actions: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+    communicate: bool = True,
+    record_messages: bool = False,
+) -> Rollout:
+    """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N)."""
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose one of {POLICIES}")
+    B, R, N, _ = poses0.shape
+    T, f = cfg.horizon, cfg.window
+    _, _, H, W = images.shape
+    device = images.device
+    G = B * R
+    rows = G * N
+    image_index = torch.arange(B, device=device).repeat_interleave(R * N)
+    pose = poses0.reshape(rows, 2)
+    hidden, n_m = net.cfg.hidden, net.cfg.message
+
+    known = policy in ("uniform", "replay")
+    decide = policy != "uniform"
+    if policy == "uniform":
+        actions = torch.randint(0, net.cfg.actions, (T - 1, B, R, N), generator=generator, device=device)
+    if known:
+        if actions is None or actions.shape != (T - 1, B, R, N):
+            raise ValueError(f"replay needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")
+        all_poses = trajectory_poses(pose, actions.reshape(T - 1, rows), cfg, H, W)  # (T, rows, 2)
+        obs = world.observe(images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f)
+        percepts = agent_step.perceive(net, obs, world.normalise_pose(all_poses.reshape(T * rows, 2), H, W, f), decide)
+        percepts = percepts.view(T, rows, -1)
+
+    state = agent_step.initial_state(rows, hidden, device)
+    inbox = agent_step.zero_inbox(G, N, n_m, device)
+    log_prob = torch.zeros(rows, device=device)
+    taken, seen, sent = [], [pose], []
+    for t in range(T):
+        if known:
+            percept = percepts[t]
+        else:
+            obs = world.observe(images, image_index, pose, f)
+            percept = agent_step.perceive(net, obs, world.normalise_pose(pose, H, W, f), decide)
+        out = agent_step.step(net, state, percept, inbox, mix, decide=decide)
+        state = out.state
+        if communicate:
+            inbox = out.message.view(G, N, n_m)
+        if record_messages:
+            sent.append(out.message.detach().view(B, R, N, n_m))
+        if t == T - 1:
+            break
+        if decide:
+            logp_all = torch.log_softmax(out.logits, dim=1)
+            if policy == "sample":
+                a = torch.multinomial(logp_all.detach().exp(), 1, generator=generator).squeeze(1)
+            elif policy == "greedy":
+                a = logp_all.detach().argmax(dim=1)
+            else:
+                a = actions[t].reshape(rows)
+            log_prob = log_prob + logp_all.gather(1, a[:, None]).squeeze(1)
+        else:
+            a = actions[t].reshape(rows)
+        taken.append(a)
+        if known:
+            pose = all_poses[t + 1]
+        else:
+            pose = world.move(pose, a, cfg.move, H, W, f)
+            seen.append(pose)
+    q = agent_step.predict(net, state).view(B, R, N, -1)
+    if known:
+        poses_out = all_poses.view(T, B, R, N, 2)
+    else:
+        poses_out = torch.stack(seen).view(T, B, R, N, 2)
+    acts = torch.stack(taken).view(T - 1, B, R, N) if taken else torch.zeros(0, B, R, N, dtype=torch.long, device=device)
+    return Rollout(
+        q=q,
+        q_bar=q.mean(dim=2),
+        log_prob=log_prob.view(B, R, N).sum(dim=2),
+        actions=acts,
+        poses=poses_out,
+        messages=torch.stack(sent) if record_messages else None,
+    )

@@ -1,0 +1,198 @@
+"""The two-stage trainer: stage 1 random walks train perception, communication and prediction;
+stage 2 freezes all of that and trains the decision LSTM and the policy.
+
+Every epoch ends with a test evaluation, a metrics row and a checkpoint. Epoch e draws its
+randomness from a generator seeded by (seed, e), so `--resume` continues exactly as an
+uninterrupted run would.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from tqdm import tqdm
+
+from agents import world
+from agents.data import ImageSet, load_dataset
+from agents.graph import Graph, load_graph
+from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
+from learner import checkpoint, metrics
+from learner.config import TrainConfig
+from learner.evaluate import EVAL_POLICIES, evaluate
+from learner.loss import generalized_pg_loss, reward
+from learner.rollout import rollout
+
+
+@dataclass
+class Run:
+    cfg: TrainConfig
+    train_set: ImageSet
+    test_set: ImageSet
+    graph: Graph
+    mix: torch.Tensor
+    net: AgentNet
+
+
+def set_threads(threads: int) -> None:
+    if threads > 0:
+        torch.set_num_threads(threads)
+
+
+def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: ImageSet | None = None) -> Run:
+    """Data, graph and a freshly initialised network (seeded) for `cfg`."""
+    set_threads(cfg.threads)
+    graph = load_graph(cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
+    if train_set is None:
+        train_set = load_dataset(cfg.dataset, True, cfg.data_dir or None, cfg.download)
+    if test_set is None:
+        test_set = load_dataset(cfg.dataset, False, cfg.data_dir or None, cfg.download)
+    train_set, test_set = train_set.subset(cfg.train_subset), test_set.subset(cfg.test_subset)
+    _, channels, height, width = train_set.images.shape
+    torch.manual_seed(cfg.seed)
+    net = AgentNet(cfg.model_config(channels, height, width, train_set.classes)).to(cfg.device)
+    return Run(cfg, train_set, test_set, graph, graph.mix_matrix().to(cfg.device), net)
+
+
+def stage_of(cfg: TrainConfig, epoch: int) -> int:
+    """Stage (1 or 2) of 0-based epoch `epoch`."""
+    return 1 if epoch < cfg.epochs_walk else 2
+
+
+def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """Adam over the stage's modules; the others are frozen (requires_grad off)."""
+    trained = PERCEPTION_MODULES if stage == 1 else DECISION_MODULES
+    for name in PERCEPTION_MODULES + DECISION_MODULES:
+        getattr(net, name).requires_grad_(name in trained)
+    return torch.optim.Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy)
+
+
+def epoch_generator(cfg: TrainConfig, epoch: int, device: str = "cpu") -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(cfg.seed * 1_000_003 + epoch)
+
+
+def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True) -> dict[str, float]:
+    cfg, net = run.cfg, run.net
+    stage = stage_of(cfg, epoch)
+    gen = epoch_generator(cfg, epoch, cfg.device)
+    wcfg = cfg.world_config()
+    images, labels = run.train_set.images, run.train_set.labels
+    _, _, H, W = images.shape
+    order = torch.randperm(len(labels), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
+    policy = "uniform" if stage == 1 else "sample"
+    net.train()
+    totals = {"loss": 0.0, "reward": 0.0, "correct": 0.0, "seen": 0}
+    start = time.perf_counter()
+    bar = tqdm(total=len(order), desc=f"epoch {epoch + 1}/{cfg.epochs} stage {stage}", unit="img", disable=not progress, leave=False)
+    for first in range(0, len(order), cfg.batch_size):
+        idx = order[first : first + cfg.batch_size]
+        imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
+        B = len(idx)
+        p0 = world.initial_poses(wcfg.layout, B * cfg.rollouts, cfg.agents, H, W, cfg.window, gen)
+        out = rollout(net, imgs, p0.view(B, cfg.rollouts, cfg.agents, 2).to(cfg.device), run.mix, wcfg, policy,
+                      generator=gen, communicate=cfg.communicate)
+        r = reward(out.q_bar, labs, cfg.reward)
+        loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        totals["loss"] += loss.item() * B
+        totals["reward"] += r.detach().mean().item() * B
+        totals["correct"] += (out.q_bar.detach().argmax(-1) == labs[:, None]).float().mean().item() * B
+        totals["seen"] += B
+        bar.update(B)
+        bar.set_postfix(img_s=f"{totals['seen'] / (time.perf_counter() - start):.0f}", loss=f"{totals['loss'] / totals['seen']:.3f}")
+    bar.close()
+    seconds = time.perf_counter() - start
+    seen = max(totals["seen"], 1)
+    return {
+        "train_loss": totals["loss"] / seen,
+        "train_reward": totals["reward"] / seen,
+        "train_accuracy": totals["correct"] / seen,
+        "train_seconds": seconds,
+        "images_per_s": totals["seen"] / seconds if seconds > 0 else 0.0,
+    }
+
+
+def evaluate_all(run: Run, policies: tuple[str, ...] = EVAL_POLICIES) -> dict[str, float]:
+    cfg = run.cfg
+    test = run.test_set
+    out = {}
+    for policy in policies:
+        ev = evaluate(run.net, test.images.to(cfg.device), test.labels, run.mix, cfg.world_config(), cfg.agents,
+                      policy, cfg.eval_batch, seed=cfg.seed, communicate=cfg.communicate)
+        out[f"test_{policy}"] = ev.accuracy
+    return out
+
+
+def checkpoint_payload(run: Run, opt: torch.optim.Optimizer, epochs_done: int, row: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "config": run.cfg.to_dict(),
+        "model_config": run.net.cfg.to_dict(),
+        "model": run.net.state_dict(),
+        "optimizer": opt.state_dict(),
+        "stage": stage_of(run.cfg, epochs_done - 1),
+        "epoch": epochs_done,
+        "weights_version": epochs_done,
+        "torch_rng": torch.get_rng_state(),
+        "metrics": row,
+    }
+
+
+def train(
+    cfg: TrainConfig,
+    resume: bool = False,
+    run: Run | None = None,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+) -> Path:
+    """Train per `cfg` into cfg.out; returns the final checkpoint's path."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    log = out / "metrics.jsonl"
+    start_epoch = 0
+    state = None
+    if resume:
+        state = checkpoint.load(last)
+        saved = TrainConfig.from_dict(state["config"])
+        # the run's identity comes from the checkpoint; only the epoch counts may grow
+        saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
+        saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
+        cfg = saved
+        start_epoch = int(state["epoch"])
+        metrics.truncate(log, start_epoch)
+    elif log.exists():
+        log.unlink()
+    if run is None:
+        run = prepare(cfg)
+    else:
+        run.cfg = cfg
+    opt = make_optimizer(run.net, stage_of(cfg, start_epoch), cfg)
+    if state is not None:
+        run.net.load_state_dict(state["model"])
+        torch.set_rng_state(state["torch_rng"])
+        if state["stage"] == stage_of(cfg, start_epoch):
+            opt.load_state_dict(state["optimizer"])
+    path = last
+    for epoch in range(start_epoch, cfg.epochs):
+        stage = stage_of(cfg, epoch)
+        if epoch > start_epoch and stage != stage_of(cfg, epoch - 1):
+            opt = make_optimizer(run.net, stage, cfg)
+        row: dict[str, Any] = {"epoch": epoch + 1, "stage": stage}
+        row.update(train_epoch(run, opt, epoch, cfg.progress))
+        row.update(evaluate_all(run))
+        metrics.append(log, row)
+        payload = checkpoint_payload(run, opt, epoch + 1, row)
+        checkpoint.save(out / f"epoch{epoch + 1:03d}.pt", payload)
+        path = checkpoint.save(last, payload)
+        metrics.plot_accuracy(metrics.read(log), out / "accuracy.png", title=describe(cfg))
+        if on_epoch:
+            on_epoch(row)
+    return path
+
+
+def describe(cfg: TrainConfig) -> str:
+    return (f"N={cfg.agents} f={cfg.window} T={cfg.horizon} N_r={cfg.rollouts} graph={cfg.graph} "
+            f"layout={cfg.layout} reward={cfg.reward}")
