@@ -38,10 +38,12 @@ Round semantics (what a distributed implementation must reproduce)
 -------------------------------------------------------------------
 * ``rounds`` counts completed rounds; the initial state is round 0 (y = q, z = 1, r = M = m = q).
 * A node's payload of round k (``outgoing()["round"] == k``) is computed from its state after k
-  rounds; its in-neighbours consume it in their (k+1)-th ``advance()``, after which their
-  ``rounds`` is k + 1.
+  rounds (shares of y(k), z(k); M, m after round k's check and reset, if any); its out-neighbours
+  consume it in their (k+1)-th ``advance()``, after which their ``rounds`` is k + 1.
 * The check happens inside the advance that completes round k, right after y, z, r, M, m are
-  updated, when k % window == 0. So converged runs always end at a multiple of window.
+  updated, when k % window == 0. So converged runs always end at a multiple of window, and at
+  2·window at the earliest unless the q_j already agree within tol (the check at round window
+  measures the spread of the q_j themselves).
 * n == 1 (a node with no in- and no out-neighbours) is done at round 0 with its own value.
 
 Incoming terms are added in ascending sender order starting from the node's own share, in both the
@@ -60,9 +62,17 @@ value dtype. Without loss this reproduces the plain shares: for float32 values t
 equals the float32 share exactly unless |σ| ≳ 2^29 |share| (so in practice bit-identical); for
 float64 values each received share carries an error ≤ 2^-53 |σ| ≈ k·2^-53 |share|, i.e. the result
 differs from the plain form by about rounds²·1e-16 relative (≤ 1e-10 for a thousand rounds).
-Under loss the max/min of a lost payload is simply missing for that round, so nodes may check
-different spreads and stop in different rounds (a node that stopped sends nothing more); the
-bound |r_j − q̄| ≲ tol then holds only approximately (mass still on a link is not in any ratio).
+Under loss a node also must not stop on a max/min it never saw, nor while mass older than the
+last reset is still on a link. So a payload carries ``complete``: the sender heard every
+in-neighbour in every round since (and including) the last check round, and every payload it heard
+was itself ``complete``. A node stops at a check only if its own flag holds; then every node's
+ratio at the reset reached it and nothing was in flight at the reset, so the bound above holds
+exactly as without loss. A node that stopped converged keeps publishing its final payload
+(``done``); an out-neighbour that receives it stops converged at its next advance (its ratio lies
+in the same shrinking hull, which includes what is still on the links). Without loss every flag
+holds and nothing changes. Under persistent loss a check needs one window with every payload
+delivered, so certification can take long on dense graphs (the ratios themselves still converge;
+``max_rounds`` bounds the run).
 """
 from __future__ import annotations
 

@@ -18,6 +18,9 @@ from agents.graph import GraphError
 from learner.checkpoint import CheckpointError
 from learner.config import TrainConfig
 
+# Modules that add subcommands: each has add_commands(subparsers, eval_flags).
+EXTRA_COMMANDS: tuple[str, ...] = ("deploy.swarm_cli", "deploy.experiment_cli")
+
 USER_ERRORS = (DataError, GraphError, CheckpointError, ValueError, FileNotFoundError)
 
 
@@ -137,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first", type=int, default=0, help="index of the first test image")
     p.add_argument("--policy", default="greedy", help="greedy, sample or uniform")
     p.set_defaults(func=cmd_show)
+
+    for module in EXTRA_COMMANDS:
+        __import__(module, fromlist=["add_commands"]).add_commands(sub, eval_flags)
     return parser
 
 

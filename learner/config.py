@@ -28,6 +28,7 @@ class TrainConfig:
     conv2: int = field(default=16, metadata={"help": "channels of the second conv layer"})
     # the optimisation
     rollouts: int = field(default=30, metadata={"help": "N_r: rollouts per image"})
+    rollouts_policy: int = field(default=0, metadata={"help": "N_r in stage 2 (0 = --rollouts)"})
     epochs_walk: int = field(default=30, metadata={"help": "stage 1 epochs (random walks)"})
     epochs_policy: int = field(default=20, metadata={"help": "stage 2 epochs (policy only)"})
     batch_size: int = field(default=64, metadata={"help": "images per update"})
@@ -47,6 +48,9 @@ class TrainConfig:
     device: str = field(default="cpu", metadata={"help": "torch device: cpu or cuda"})
     out: str = field(default="runs/latest", metadata={"help": "run folder: checkpoints, metrics, figures"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
+
+    def rollouts_in(self, stage: int) -> int:
+        return self.rollouts_policy if stage == 2 and self.rollouts_policy else self.rollouts
 
     @property
     def epochs(self) -> int:

@@ -42,6 +42,25 @@ def trajectory_poses(poses0: torch.Tensor, actions: torch.Tensor, cfg: WorldConf
     return torch.stack(poses)
 
 
+def perceive_rows(
+    net: AgentNet, images: torch.Tensor, image_index: torch.Tensor, poses: torch.Tensor, window: int, decide: bool
+) -> torch.Tensor:
+    """agents/step.perceive for every row, computed once per distinct (image, pose).
+
+    Rollouts of one image revisit the same windows (all start at the same poses, and random walks
+    cross): at f=4, T=7, N_r=4 only 47% of the rows are distinct, at N_r=30 only 14%, so the
+    feature CNN and the gate projection run on the distinct rows and are gathered back.
+    """
+    _, _, H, W = images.shape
+    key = (image_index * H + poses[:, 0]) * W + poses[:, 1]
+    distinct, inverse = torch.unique(key, return_inverse=True)
+    d_image, d_flat = distinct // (H * W), distinct % (H * W)
+    d_pose = torch.stack([d_flat // W, d_flat % W], dim=1)
+    obs = world.observe(images, d_image, d_pose, window)
+    percept = agent_step.perceive(net, obs, world.normalise_pose(d_pose, H, W, window), decide)
+    return percept[inverse]
+
+
 def rollout(
     net: AgentNet,
     images: torch.Tensor,
@@ -75,8 +94,7 @@ def rollout(
         if actions is None or actions.shape != (T - 1, B, R, N):
             raise ValueError(f"replay needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")
         all_poses = trajectory_poses(pose, actions.reshape(T - 1, rows), cfg, H, W)  # (T, rows, 2)
-        obs = world.observe(images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f)
-        percepts = agent_step.perceive(net, obs, world.normalise_pose(all_poses.reshape(T * rows, 2), H, W, f), decide)
+        percepts = perceive_rows(net, images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f, decide)
         percepts = percepts.view(T, rows, -1)
 
     state = agent_step.initial_state(rows, hidden, device)
@@ -87,8 +105,7 @@ def rollout(
         if known:
             percept = percepts[t]
         else:
-            obs = world.observe(images, image_index, pose, f)
-            percept = agent_step.perceive(net, obs, world.normalise_pose(pose, H, W, f), decide)
+            percept = perceive_rows(net, images, image_index, pose, f, decide)
         out = agent_step.step(net, state, percept, inbox, mix, decide=decide)
         state = out.state
         if communicate:

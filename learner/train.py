@@ -89,9 +89,9 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
     for first in range(0, len(order), cfg.batch_size):
         idx = order[first : first + cfg.batch_size]
         imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
-        B = len(idx)
-        p0 = world.initial_poses(wcfg.layout, B * cfg.rollouts, cfg.agents, H, W, cfg.window, gen)
-        out = rollout(net, imgs, p0.view(B, cfg.rollouts, cfg.agents, 2).to(cfg.device), run.mix, wcfg, policy,
+        B, R = len(idx), cfg.rollouts_in(stage)
+        p0 = world.initial_poses(wcfg.layout, B * R, cfg.agents, H, W, cfg.window, gen)
+        out = rollout(net, imgs, p0.view(B, R, cfg.agents, 2).to(cfg.device), run.mix, wcfg, policy,
                       generator=gen, communicate=cfg.communicate)
         r = reward(out.q_bar, labs, cfg.reward)
         loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
@@ -146,8 +146,10 @@ def train(
     resume: bool = False,
     run: Run | None = None,
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
+    plot: bool = True,
 ) -> Path:
-    """Train per `cfg` into cfg.out; returns the final checkpoint's path."""
+    """Train per `cfg` into cfg.out; returns the final checkpoint's path. `plot` redraws
+    accuracy.png every epoch (off for many tiny runs, where drawing costs more than training)."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last.pt"
@@ -187,7 +189,8 @@ def train(
         payload = checkpoint_payload(run, opt, epoch + 1, row)
         checkpoint.save(out / f"epoch{epoch + 1:03d}.pt", payload)
         path = checkpoint.save(last, payload)
-        metrics.plot_accuracy(metrics.read(log), out / "accuracy.png", title=describe(cfg))
+        if plot:
+            metrics.plot_accuracy(metrics.read(log), out / "accuracy.png", title=describe(cfg))
         if on_epoch:
             on_epoch(row)
     return path

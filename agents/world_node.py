@@ -1,0 +1,432 @@
+"""The world process: owns the dataset, hands out episode batches, collects every agent's class.
+
+Observations: the `episodes` payload carries the pixels of the batch's images next to their ids
+and every agent's initial pose, so agents need no dataset and compute o(I, p) themselves with
+agents/world.observe (observations depend only on image and pose). The cost is B·C·H·W·4 bytes
+per batch (200 KB for 64 MNIST images, once per batch, not per step); the alternative, a
+queryable keyed by pose, would add a round trip to every step (docs/SWARM.md compares them).
+
+A batch ends when every agent's result has arrived. It fails, is aborted on the bus and run again
+(after the missing process is back, up to `retries` times) when an agent dies (its liveliness token
+disappears: noticed within milliseconds), reports an error (a timeout naming the agent it waited
+for) or says nothing within `batch_timeout`. Training runs the core trainer's schedule (same
+epochs, image order, initial poses and stages) with the learner one update behind at most
+`staleness` batches; evaluation runs the vectorized evaluator's initial poses, so both compare.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from agents import world
+from agents.config import WorldConfig
+from agents.lifecycle import Stop
+from agents.swarm_config import SwarmConfig
+from bus import keys, wire
+from bus.mailbox import Mailbox
+from bus.session import close_session, open_session
+
+log = logging.getLogger("maic.world")
+
+
+class WorldError(RuntimeError):
+    """The run cannot go on (a process that does not come back, a batch that keeps failing)."""
+
+
+@dataclass
+class BatchSpec:
+    image_ids: torch.Tensor  # (B,) index of each image in its dataset
+    images: torch.Tensor  # (B, C, H, W)
+    labels: torch.Tensor  # (B,)
+    poses0: torch.Tensor  # (B, R, N, 2)
+    policy: str
+    mode: str  # "train" or "eval"
+    epoch: int = 0
+    stage: int = 0
+
+
+@dataclass
+class BatchResult:
+    batch: int
+    classes: torch.Tensor  # (B·R,) the agents' common class per episode (a vote if they disagree)
+    agree: bool
+    rounds: int
+    seconds: float  # episodes message to the last result
+    steps_seconds: float  # the slowest agent's T steps
+    exchange_seconds: float  # the slowest agent's waiting for messages
+    consensus_seconds: float
+
+
+@dataclass
+class Stats:
+    episodes: int = 0
+    batches: int = 0
+    failed: int = 0
+    disagreements: int = 0
+    seconds: float = 0.0
+    steps_seconds: float = 0.0
+    exchange_seconds: float = 0.0
+    consensus_seconds: float = 0.0
+    rounds: int = 0
+    failures: list[str] = field(default_factory=list)
+
+    def add(self, res: BatchResult, episodes: int) -> None:
+        self.episodes += episodes
+        self.batches += 1
+        self.disagreements += int(not res.agree)
+        self.seconds += res.seconds
+        self.steps_seconds += res.steps_seconds
+        self.exchange_seconds += res.exchange_seconds
+        self.consensus_seconds += res.consensus_seconds
+        self.rounds += res.rounds
+
+    def summary(self, horizon: int) -> dict[str, Any]:
+        b = max(self.batches, 1)
+        return {
+            "episodes": self.episodes, "batches": self.batches, "failed_batches": self.failed,
+            "episodes_per_s": self.episodes / self.seconds if self.seconds > 0 else 0.0,
+            "batch_ms": 1e3 * self.seconds / b,
+            "step_ms": 1e3 * self.steps_seconds / b / max(horizon, 1),
+            "exchange_ms": 1e3 * self.exchange_seconds / b / max(horizon - 1, 1),
+            "consensus_ms": 1e3 * self.consensus_seconds / b,
+            "consensus_rounds": self.rounds / b,
+            "disagreements": self.disagreements,
+            "failures": self.failures[-20:],
+        }
+
+
+class WorldNode:
+    def __init__(self, agents: int, classes: int, wcfg: WorldConfig, swarm: SwarmConfig, communicate: bool = True,
+                 seed: int = 0, serve_hub: bool = False):
+        self.n = agents
+        self.classes = classes
+        self.wcfg = wcfg
+        self.swarm = swarm
+        self.run = keys.check_run(swarm.run)
+        self.communicate = communicate
+        self.seed = seed
+        self.serve_hub = serve_hub
+        self.box = Mailbox()
+        self.drops = wire.Drops("world")
+        self.session = None
+        self.next_batch = 0
+        self.version = -1
+        self.stats = Stats()
+        self._deaths: dict[tuple[str, int], int] = {}
+
+    # ------------------------------------------------------------------------------- the bus
+
+    def open(self) -> "WorldNode":
+        import zenoh
+
+        self.session = s = open_session(self.swarm.bus(self.serve_hub))
+        block = zenoh.CongestionControl.BLOCK
+        run = self.run
+        self._pubs = {
+            "episodes": s.declare_publisher(keys.episodes(run), congestion_control=block),
+            "control": s.declare_publisher(keys.control(run), congestion_control=block),
+            "outcome": s.declare_publisher(keys.outcome(run), congestion_control=block),
+        }
+        self._subs = [
+            s.declare_subscriber(keys.agent_results(run), wire.listener("result", run, self.drops, self._on_result, keys.sender_of)),
+            s.declare_subscriber(keys.status(run), wire.listener("status", run, self.drops, self._on_status)),
+            s.liveliness().declare_subscriber(keys.alive_all(run), self._on_alive, history=True),
+        ]
+        self._token = s.liveliness().declare_token(keys.alive(run, "world", 0))
+        return self
+
+    def close(self) -> None:
+        if self.drops.total:
+            log.warning("world: %s", self.drops.summary())
+        close_session(self.session)
+        self.session = None
+
+    def __enter__(self) -> "WorldNode":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _on_result(self, msg: dict) -> None:
+        if 0 <= msg["sender"] < self.n:
+            self.box.put(("result", msg["batch"], msg["sender"]), msg)
+
+    def _on_status(self, msg: dict) -> None:
+        seq = self.box.get(("status-seq",), 0) + 1
+        self.box.put(("status",), msg)
+        self.box.put(("status-seq",), seq)
+
+    def _on_status_reply(self, reply) -> None:
+        if reply.ok is not None:
+            wire.listener("status", self.run, self.drops, self._on_status)(reply.ok)
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        who = keys.parse_alive(str(sample.key_expr))
+        if who is None or who[0] in ("world", "supervisor"):
+            return
+        name = f"{who[0]} {who[1]}" if who[0] == "agent" else who[0]
+        if sample.kind == zenoh.SampleKind.PUT:
+            if self._deaths.get(who):
+                log.info("%s is back", name)
+            self.box.put(("alive",) + who, True)
+        else:
+            self._deaths[who] = self._deaths.get(who, 0) + 1
+            self.box.pop(("alive",) + who)
+            log.warning("%s died: its liveliness token %s is gone", name, keys.alive(self.run, *who))
+            self.box.notify()
+
+    def publish(self, kind: str, **fields: Any) -> None:
+        self._pubs[kind].put(wire.encode(kind, self.run, 0, **fields))
+
+    def stop(self, reason: str = "done") -> None:
+        """Tell every process the run is over."""
+        self.publish("control", batch=-1, command="stop", reason=reason)
+
+    # --------------------------------------------------------------------------- membership
+
+    def members(self, learner: bool = True) -> list[tuple[str, int]]:
+        return [("agent", i) for i in range(self.n)] + ([("learner", 0)] if learner else [])
+
+    def wait_members(self, learner: bool = True) -> None:
+        """Block until every agent (and the learner) holds a liveliness token; error naming who is missing."""
+        need = self.members(learner)
+
+        def ready(items):
+            if ("stop",) in items:
+                raise Stop(items[("stop",)])
+            return True if all(("alive",) + m in items for m in need) else None
+
+        if self.box.wait_for(ready, 0.0):
+            return
+        missing = [m for m in need if self.box.get(("alive",) + m) is None]
+        log.info("waiting for %s (liveliness tokens under %s)", _names(missing), keys.alive_all(self.run)[:-3])
+        if self.box.wait_for(ready, self.swarm.join_timeout) is None:
+            missing = [m for m in need if self.box.get(("alive",) + m) is None]
+            raise WorldError(f"{_names(missing)} not alive after {self.swarm.join_timeout:g} s "
+                             f"(no liveliness token under {keys.alive_all(self.run)[:-3]})")
+
+    def wait_version(self, newer_than: int = -1) -> dict:
+        """The learner's status once its weights version is above `newer_than`."""
+
+        def ready(items):
+            st = items.get(("status",))
+            return st if st is not None and st["version"] > newer_than else None
+
+        deadline = time.monotonic() + self.swarm.join_timeout
+        st = self.box.wait_for(ready, 0.0)
+        while st is None and time.monotonic() < deadline:  # the status may have been published before we joined: ask
+            self.session.get(keys.status(self.run), self._on_status_reply, timeout=1.0)
+            st = self.box.wait_for(ready, min(1.0, max(0.0, deadline - time.monotonic())))
+        if st is None:
+            raise WorldError(f"no weights version above {newer_than} from the learner within {self.swarm.join_timeout:g} s "
+                             f"(key {keys.status(self.run)})")
+        self.version = st["version"]
+        return st
+
+    # ---------------------------------------------------------------------------- batches
+
+    def run_batch(self, spec: BatchSpec) -> BatchResult:
+        """Run one episode batch to its end, re-running it after a failure once everyone is back."""
+        for attempt in range(self.swarm.retries + 1):
+            self.wait_members(learner=True)
+            b = self.next_batch
+            self.next_batch += 1
+            out = self._attempt(b, spec)
+            if isinstance(out, BatchResult):
+                return out
+            self.stats.failed += 1
+            self.stats.failures.append(f"batch {b}: {out}")
+            log.warning("batch %d failed: %s%s", b, out, "; running it again" if attempt < self.swarm.retries else "")
+            self.publish("control", batch=b, command="abort", reason=out)
+            self.publish("outcome", batch=b, ok=False, reason=out, labels=spec.labels, predicted=torch.zeros(0, dtype=torch.long),
+                         agree=False, seconds=0.0)
+            self.box.discard(lambda k: k[0] == "result" and k[1] == b)
+        raise WorldError(f"an episode batch failed {self.swarm.retries + 1} times; last: {out}")
+
+    def _attempt(self, b: int, spec: BatchSpec) -> BatchResult | str:
+        rows = spec.poses0.shape[0] * spec.poses0.shape[1]
+        deaths = {m: self._deaths.get(m, 0) for m in self.members()}
+        start = time.perf_counter()
+        self.publish(
+            "episodes", batch=b, epoch=spec.epoch, stage=spec.stage, mode=spec.mode, policy=spec.policy,
+            version=self.version, seed=self.seed, communicate=self.communicate, window=self.wcfg.window,
+            stride=self.wcfg.stride, horizon=self.wcfg.horizon, tol=self.swarm.tol, max_rounds=self.swarm.max_rounds,
+            image_ids=spec.image_ids, images=spec.images, poses0=spec.poses0,
+        )
+
+        def ready(items):
+            if ("stop",) in items:
+                raise Stop(items[("stop",)])
+            for m, count in deaths.items():  # the learner's death loses an update (see _catch_up), not the batch
+                if m[0] == "agent" and self._deaths.get(m, 0) > count:
+                    return f"agent {m[1]} died during batch {b} (liveliness token {keys.alive(self.run, *m)} gone)"
+            got = []
+            for i in range(self.n):
+                r = items.get(("result", b, i))
+                if r is None:
+                    continue
+                if r["error"]:
+                    return f"agent {i} reported: {r['error']}"
+                c = r["classes"]
+                if tuple(c.shape) != (rows,) or (len(c) and (int(c.min()) < 0 or int(c.max()) >= self.classes)):
+                    del items[("result", b, i)]
+                    self.drops.drop("result", f"agent {i} batch {b}: classes of shape {tuple(c.shape)} for {rows} episodes")
+                    continue
+                got.append(r)
+            return got if len(got) == self.n else None
+
+        out = self.box.wait_for(ready, self.swarm.batch_timeout)
+        seconds = time.perf_counter() - start
+        if out is None:
+            missing = [i for i in range(self.n) if self.box.get(("result", b, i)) is None]
+            return f"no result from agent {', '.join(map(str, missing))} within {self.swarm.batch_timeout:g} s"
+        if isinstance(out, str):
+            return out
+        self.box.discard(lambda k: k[0] == "result" and k[1] == b)
+        classes = torch.stack([r["classes"] for r in out])  # (N, rows)
+        agree = bool((classes == classes[0]).all())
+        voted = classes[0] if agree else torch.mode(classes, dim=0).values
+        res = BatchResult(
+            batch=b, classes=voted, agree=agree, rounds=max(r["rounds"] for r in out), seconds=seconds,
+            steps_seconds=max(r["steps_seconds"] for r in out), exchange_seconds=max(r["exchange_seconds"] for r in out),
+            consensus_seconds=max(r["consensus_seconds"] for r in out),
+        )
+        if not agree:
+            log.warning("batch %d: the agents ended with different classes on %d episodes (consensus %s after %d rounds)",
+                        b, int((classes != classes[0]).any(0).sum()), "converged" if all(r["converged"] for r in out) else
+                        "hit the round cap", res.rounds)
+        self.publish("outcome", batch=b, ok=True, reason="", labels=spec.labels, predicted=voted, agree=agree, seconds=seconds)
+        self.stats.add(res, rows)
+        return res
+
+    # ------------------------------------------------------------------------- evaluation
+
+    def evaluate(self, images: torch.Tensor, labels: torch.Tensor, poses0: torch.Tensor, policy: str,
+                 per_batch: int, progress: bool = True) -> tuple[float, torch.Tensor]:
+        """Accuracy and class per image, one episode per image, `per_batch` images per batch."""
+        predicted = []
+        last = time.monotonic()
+        for start in range(0, len(images), per_batch):
+            end = min(start + per_batch, len(images))
+            spec = BatchSpec(torch.arange(start, end), images[start:end], labels[start:end], poses0[start:end, None],
+                             policy, "eval")
+            predicted.append(self.run_batch(spec).classes)
+            if progress and (time.monotonic() - last > 1.0 or end == len(images)):
+                last = time.monotonic()
+                done = torch.cat(predicted)
+                log.info("eval: %d/%d images, accuracy %.2f%%, %.0f episodes/s", end, len(images),
+                         100 * (done == labels[:end]).float().mean().item(), self.stats.summary(self.wcfg.horizon)["episodes_per_s"])
+        pred = torch.cat(predicted) if predicted else torch.zeros(0, dtype=torch.long)
+        acc = (pred == labels).float().mean().item() if len(pred) else float("nan")
+        return acc, pred
+
+    # --------------------------------------------------------------------------- training
+
+    def train(self, cfg, train_set, test_set, test_poses: torch.Tensor, out: Path,
+              stage_of: Callable[[Any, int], int], epoch_generator: Callable[[Any, int], torch.Generator]) -> list[dict[str, Any]]:
+        """The core trainer's schedule through the swarm (cfg: a TrainConfig; its stage_of and epoch_generator
+        are passed in, the arrows point from learner/ to agents/); a test evaluation before and after each epoch."""
+        _, _, H, W = train_set.images.shape
+        rows: list[dict[str, Any]] = []
+        metrics = out / "swarm_metrics.jsonl"
+        out.mkdir(parents=True, exist_ok=True)
+        metrics.write_text("")
+
+        def test_row(epoch: int, stage: int, extra: dict[str, Any]) -> None:
+            acc, _ = self.evaluate(test_set.images, test_set.labels, test_poses, "greedy", self.swarm.episodes, progress=False)
+            row = {"epoch": epoch, "stage": stage, "version": self.version, **extra, "test_greedy": acc,
+                   **{k: v for k, v in self.stats.summary(self.wcfg.horizon).items() if k != "failures"}}
+            rows.append(row)
+            with open(metrics, "a") as fh:
+                fh.write(json.dumps(row) + "\n")
+            log.info("epoch %d (stage %d): version %d, %stest accuracy %.2f%%", epoch, stage, self.version,
+                     f"train accuracy {100 * extra['train_accuracy']:.2f}%, " if "train_accuracy" in extra else "", 100 * acc)
+
+        test_row(0, 1, {})
+        pending: deque[int] = deque()
+        for epoch in range(cfg.epochs):
+            stage = stage_of(cfg, epoch)
+            gen = epoch_generator(cfg, epoch)
+            order = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
+            policy = "uniform" if stage == 1 else "sample"
+            correct, seen = 0.0, 0
+            last = time.monotonic()
+            for first in range(0, len(order), cfg.batch_size):
+                idx = order[first : first + cfg.batch_size]
+                B = len(idx)
+                p0 = world.initial_poses(self.wcfg.layout, B * cfg.rollouts, self.n, H, W, self.wcfg.window, gen)
+                self._catch_up(pending)
+                labels = train_set.labels[idx]
+                spec = BatchSpec(idx, train_set.images[idx], labels, p0.view(B, cfg.rollouts, self.n, 2), policy, "train",
+                                 epoch, stage)
+                res = self.run_batch(spec)
+                pending.append(res.batch)
+                correct += (res.classes.view(B, cfg.rollouts) == labels[:, None]).float().mean().item() * B
+                seen += B
+                if time.monotonic() - last > 1.0:
+                    last = time.monotonic()
+                    log.info("train epoch %d (stage %d): %d/%d images, weights version %d, train accuracy %.2f%%, %.0f episodes/s",
+                             epoch + 1, stage, seen, len(order), self.version, 100 * correct / seen,
+                             self.stats.summary(self.wcfg.horizon)["episodes_per_s"])
+            self._catch_up(pending, everything=True)
+            test_row(epoch + 1, stage, {"train_accuracy": correct / max(seen, 1)})
+        return rows
+
+    def _catch_up(self, pending: deque[int], everything: bool = False) -> None:
+        """Wait until at most `staleness` trained batches (none with `everything`) await the learner."""
+        limit = 0 if everything else self.swarm.staleness
+        while len(pending) > limit:
+            oldest = pending[0]
+            learner = ("learner", 0)
+            deaths = self._deaths.get(learner, 0)
+            seq = self.box.get(("status-seq",), 0)
+
+            def ready(items):
+                if ("stop",) in items:
+                    raise Stop(items[("stop",)])
+                if self._deaths.get(learner, 0) > deaths:
+                    return "dead"
+                st = items.get(("status",))
+                return st if st is not None and st["batch"] >= oldest else None
+
+            st = self.box.wait_for(ready, self.swarm.update_timeout)
+            if st is None:
+                raise WorldError(f"the learner did not apply batch {oldest} within {self.swarm.update_timeout:g} s "
+                                 f"(key {keys.status(self.run)})")
+            if st == "dead":
+                log.warning("the learner died: the updates of batch %s are lost; waiting for it to resume",
+                            ", ".join(map(str, pending)))
+                pending.clear()
+                self.wait_members()
+                st = self._wait_status_after(seq)
+                log.info("the learner resumed at weights version %d (last batch it applied: %d)", st["version"], st["batch"])
+            else:
+                while pending and pending[0] <= st["batch"]:
+                    pending.popleft()
+            if st["version"] < self.version:
+                log.warning("weights version went down from %d to %d", self.version, st["version"])
+            self.version = st["version"]
+            if st["note"]:
+                log.info("learner: %s", st["note"])
+
+    def _wait_status_after(self, seq: int) -> dict:
+        def ready(items):
+            return items.get(("status",)) if items.get(("status-seq",), 0) > seq else None
+
+        st = self.box.wait_for(ready, self.swarm.join_timeout)
+        if st is None:
+            raise WorldError(f"the learner came back but sent no status within {self.swarm.join_timeout:g} s")
+        return st
+
+
+def _names(members: list[tuple[str, int]]) -> str:
+    return ", ".join(f"agent {i}" if role == "agent" else role for role, i in members)

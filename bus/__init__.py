@@ -1,0 +1,1 @@
+"""The transport: Zenoh sessions, the key-expression scheme and the msgpack wire format; nothing of the model."""

@@ -1,0 +1,74 @@
+"""A thread-safe store between Zenoh callback threads and a process's main loop.
+
+Callbacks `put` decoded payloads under keys of their choosing; the main thread waits with
+`wait_for(ready, timeout)`, where `ready` inspects (and may pop) items under the lock and returns
+a value once what it waits for is there. Every wait has a timeout, so the caller can raise an
+error that names what is missing.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Callable, Hashable, TypeVar
+
+T = TypeVar("T")
+
+
+class Mailbox:
+    def __init__(self) -> None:
+        self._items: dict[Hashable, Any] = {}
+        self._cond = threading.Condition()
+
+    def put(self, key: Hashable, value: Any, replace: bool = True) -> None:
+        with self._cond:
+            if replace or key not in self._items:
+                self._items[key] = value
+            self._cond.notify_all()
+
+    def append(self, key: Hashable, value: Any, limit: int = 16) -> None:
+        """Add a candidate under `key` (a list): the reader takes the first that fits, so a malformed
+        payload that arrived first cannot shut out the genuine one. The newest `limit` are kept."""
+        with self._cond:
+            box = self._items.setdefault(key, [])
+            box.append(value)
+            if len(box) > limit:
+                del box[0]
+            self._cond.notify_all()
+
+    def get(self, key: Hashable, default: Any = None) -> Any:
+        with self._cond:
+            return self._items.get(key, default)
+
+    def pop(self, key: Hashable, default: Any = None) -> Any:
+        with self._cond:
+            return self._items.pop(key, default)
+
+    def discard(self, predicate: Callable[[Hashable], bool]) -> int:
+        """Remove every item whose key matches; returns how many."""
+        with self._cond:
+            doomed = [k for k in self._items if predicate(k)]
+            for k in doomed:
+                del self._items[k]
+            return len(doomed)
+
+    def keys(self) -> list[Hashable]:
+        with self._cond:
+            return list(self._items)
+
+    def notify(self) -> None:
+        """Wake the waiters (after a change they should look at that is not an item)."""
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait_for(self, ready: Callable[[dict[Hashable, Any]], T | None], timeout: float) -> T | None:
+        """Call ready(items) under the lock until it returns something else than None, or time out (None)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                out = ready(self._items)
+                if out is not None:
+                    return out
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.5))

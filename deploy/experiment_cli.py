@@ -1,0 +1,52 @@
+"""`maic experiment NAME [--budget smoke|quick|paper] [--out DIR]`: the paper's experiments.
+
+Each writes PNG figures, results.md and results.csv into its run folder and resumes where it
+stopped when run again with the same --out (docs/EXPERIMENTS.md).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from learner.experiments import EXPERIMENTS
+from learner.experiments.common import BUDGET_NAMES
+
+
+def add_commands(sub, eval_flags=None) -> None:
+    p = sub.add_parser("experiment", help="run one of the paper's experiments: figures and a results table (resumable)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", choices=EXPERIMENTS + ("all",), help="the experiment (all: every one, each in OUT/NAME)")
+    p.add_argument("--budget", choices=BUDGET_NAMES, default="quick",
+                   help="smoke (seconds, for tests), quick (~30 min on 2 CPU cores), paper (the paper's protocol; use a GPU)")
+    p.add_argument("--out", default="", help="run folder (default runs/experiments/NAME-BUDGET); rerun with it to resume")
+    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0 = all cores)")
+    p.add_argument("--data-dir", default="", help="dataset folder (default $MAIC_DATA_DIR or ~/.cache/maic/data)")
+    p.add_argument("--estimate", action="store_true", help="print the estimated cost on one CPU core and exit")
+    p.set_defaults(func=cmd_experiment)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from learner.experiments import cost
+    from learner.experiments.runner import default_out, estimate, run_experiment
+
+    names = EXPERIMENTS if args.name == "all" else (args.name,)
+    if args.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {args.device}: no CUDA device is available here")
+    for name in names:
+        if args.estimate:
+            print(f"{name}: {cost.minutes(estimate(name, args.budget))} on one CPU core (budget {args.budget})")
+            continue
+        if args.out:
+            out = Path(args.out) / name if args.name == "all" else Path(args.out)
+        else:
+            out = default_out(name, args.budget)
+        outcome = run_experiment(name, args.budget, out, device=args.device, threads=args.threads, data_dir=args.data_dir)
+        print(outcome.table[0])
+        for figure in outcome.figures:
+            print(figure, file=sys.stderr)
+    return 0

@@ -1,0 +1,252 @@
+"""The swarm's subcommands: `maic swarm` (everything on one machine) and `maic agent|world|learner`
+(one process each, for runs across hosts: point them at one hub with --hub or a --zenoh-config).
+
+Every TrainConfig flag of `maic train` and every SwarmConfig flag (agents/swarm_config.py) is
+accepted where it means something, with the same defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from agents.swarm_config import SwarmConfig
+from learner.config import TrainConfig
+
+log = logging.getLogger("maic")
+
+
+def _common(p: argparse.ArgumentParser, train_flags: bool = True) -> None:
+    from deploy.cli import add_config_flags
+
+    if train_flags:
+        add_config_flags(p, TrainConfig)
+    else:
+        add_config_flags(p, TrainConfig, only=("agents", "graph", "threads"))
+    add_config_flags(p, SwarmConfig)
+    p.add_argument("--parent-pid", type=int, default=0, help=argparse.SUPPRESS)
+    # None = not given: with --eval the checkpoint's value is used
+    p.set_defaults(agents=None, graph=None)
+
+
+def _mode(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--train", action="store_true", help="train through the swarm (TrainConfig flags apply)")
+    g.add_argument("--eval", metavar="CHECKPOINT", default="", help="evaluate a checkpoint through the swarm")
+
+
+def add_commands(sub, eval_flags=None) -> None:
+    p = sub.add_parser("swarm", help="world, N agents and the learner as processes over Zenoh, supervised")
+    _mode(p)
+    _common(p)
+    p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
+    p.add_argument("--summary", default="", help="write the world's figures (accuracy, episodes/s, latencies) as JSON")
+    p.add_argument("--resume", action="store_true", help="--train: the learner resumes from --out's last.pt")
+    p.set_defaults(func=cmd_swarm, hub="auto")
+
+    p = sub.add_parser("agent", help="one agent process")
+    p.add_argument("--id", type=int, required=True, help="this agent's id, 0..N-1")
+    _common(p, train_flags=False)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("world", help="the world process (dataset, episode batches, results)")
+    _mode(p)
+    _common(p)
+    p.add_argument("--serve-hub", action=argparse.BooleanOptionalAction, default=True,
+                   help="listen on --hub, so the other processes can connect to it (default: on)")
+    p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
+    p.add_argument("--summary", default="", help="write the world's figures as JSON")
+    p.set_defaults(func=cmd_world)
+
+    p = sub.add_parser("learner", help="the learner process (replay, updates, weights)")
+    _mode(p)
+    _common(p)
+    p.add_argument("--resume", action="store_true", help="--train: resume from --out's last.pt if there is one")
+    p.set_defaults(func=cmd_learner)
+
+
+# ---------------------------------------------------------------------------------- configs
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """--train: the flags; --eval: the checkpoint's config with --agents, --graph, --data-dir,
+    --test-subset, --seed and --threads from the flags."""
+    from deploy.cli import config_from_args
+    from learner import checkpoint
+
+    if getattr(args, "eval", ""):
+        cfg = TrainConfig.from_dict(checkpoint.load(args.eval)["config"])
+        cfg.data_dir = args.data_dir or cfg.data_dir
+        cfg.test_subset, cfg.seed, cfg.threads = args.test_subset, args.seed, args.threads
+    else:
+        defaults = TrainConfig()
+        values = {k: v for k, v in vars(args).items() if v is not None}
+        cfg = config_from_args(argparse.Namespace(**{**defaults.to_dict(), **values}))
+    if args.agents is not None:
+        cfg.agents = args.agents
+    if args.graph is not None:
+        cfg.graph = args.graph
+    return cfg
+
+
+def swarm_config(args: argparse.Namespace) -> SwarmConfig:
+    from deploy.cli import config_from_args
+
+    return config_from_args(args, SwarmConfig)
+
+
+def _graph(cfg: TrainConfig):
+    from agents.graph import load_graph
+
+    return load_graph(cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
+
+
+def exit_now(rc: int) -> None:
+    """Leave without the interpreter's teardown: with torch loaded it takes seconds (3.7 s measured
+    here) after everything is already closed and written; sessions are closed, files flushed."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
+def _process(role: str, args: argparse.Namespace):
+    from agents.lifecycle import install, setup_logging
+
+    setup_logging(role)
+    install(args.parent_pid)
+
+
+# --------------------------------------------------------------------------------- commands
+
+
+def cmd_swarm(args: argparse.Namespace) -> int:
+    from agents.lifecycle import setup_logging
+    from deploy.swarm import config_argv, launch
+
+    setup_logging("swarm")
+    cfg = train_config(args)
+    swarm = swarm_config(args)
+    _graph(cfg)  # refuse a bad graph before anything starts
+    mode = "eval" if args.eval else "train"
+    skip = ("agents", "graph", "threads")
+    train_argv = config_argv(cfg, skip=skip) if mode == "train" else _eval_argv(cfg)
+    exit_now(launch(mode, train_argv, swarm, cfg.agents, cfg.graph, args.eval, args.predictions, args.summary,
+                    args.resume, threads=max(1, cfg.threads)))
+
+
+def _eval_argv(cfg: TrainConfig) -> list[str]:
+    argv = ["--test-subset", str(cfg.test_subset), "--seed", str(cfg.seed)]
+    return argv + (["--data-dir", cfg.data_dir] if cfg.data_dir else [])
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from agents.lifecycle import Shutdown
+    from agents.node import AgentNode
+
+    _process(f"agent {args.id}", args)
+    cfg = train_config(args)
+    try:
+        rc = AgentNode(args.id, _graph(cfg), swarm_config(args), threads=max(1, cfg.threads)).serve()
+    except Shutdown as exc:
+        rc = 128 + exc.signum
+    exit_now(rc)
+
+
+def cmd_learner(args: argparse.Namespace) -> int:
+    from agents.lifecycle import Shutdown
+    from learner.server import LearnerNode
+
+    _process("learner", args)
+    cfg = train_config(args)
+    swarm = swarm_config(args)
+    graph = _graph(cfg)
+    try:
+        if args.eval:
+            node = LearnerNode.serving(Path(args.eval), swarm, graph)
+        else:
+            last = Path(cfg.out) / "last.pt"
+            if args.resume and last.is_file():
+                node = LearnerNode.resume(last, cfg, swarm, graph)
+            else:
+                node = _fresh_learner(cfg, swarm, graph)
+        node.cfg.threads = max(1, cfg.threads)
+        rc = node.serve()
+    except Shutdown as exc:
+        rc = 128 + exc.signum
+    exit_now(rc)
+
+
+def _fresh_learner(cfg: TrainConfig, swarm: SwarmConfig, graph):
+    from agents.data import load_dataset
+    from learner.server import LearnerNode
+
+    test = load_dataset(cfg.dataset, False, cfg.data_dir or None, cfg.download)  # only for the image shape
+    _, channels, height, width = test.images.shape
+    node = LearnerNode.fresh(cfg, swarm, graph, channels, height, width, test.classes)
+    node.save()  # version 0 on disk first: a restart then resumes above anything published
+    return node
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    exit_now(_world(args))
+
+
+def _world(args: argparse.Namespace) -> int:
+    from agents.data import load_dataset
+    from agents.lifecycle import Shutdown, Stop
+    from agents.world_node import WorldError, WorldNode
+    from deploy.cli import write_predictions
+    from learner.evaluate import eval_poses
+    from learner.train import epoch_generator, stage_of
+
+    _process("world", args)
+    cfg = train_config(args)
+    swarm = swarm_config(args)
+    graph = _graph(cfg)
+    test = load_dataset(cfg.dataset, False, cfg.data_dir or None, cfg.download).subset(cfg.test_subset)
+    train_set = None if args.eval else load_dataset(cfg.dataset, True, cfg.data_dir or None, cfg.download).subset(cfg.train_subset)
+    wcfg = cfg.world_config()
+    _, _, H, W = test.images.shape
+    node = WorldNode(graph.n, test.classes, wcfg, swarm, cfg.communicate, seed=cfg.seed, serve_hub=args.serve_hub)
+    summary: dict = {"mode": "eval" if args.eval else "train", "agents": graph.n, "graph": graph.source}
+    try:
+        with node:
+            node.wait_members()
+            node.wait_version()
+            test_poses = eval_poses(wcfg, len(test), graph.n, H, W, cfg.seed)
+            try:
+                if args.eval:
+                    acc, pred = node.evaluate(test.images, test.labels, test_poses, swarm.policy, swarm.episodes)
+                    summary["accuracy"] = acc
+                    if args.predictions:
+                        write_predictions(args.predictions, test.labels.tolist(), pred.tolist())
+                        log.info("predictions: %s", args.predictions)
+                else:
+                    rows = node.train(cfg, train_set, test, test_poses, Path(cfg.out), stage_of, epoch_generator)
+                    summary["epochs"] = rows
+                    summary["accuracy"] = rows[-1]["test_greedy"] if rows else float("nan")
+            except WorldError as exc:
+                node.stop(f"the world failed: {exc}")
+                log.error("maic world: error: %s", exc)
+                return 1
+            node.stop("done")
+            summary.update(node.stats.summary(wcfg.horizon))
+            summary["version"] = node.version
+    except Stop:
+        return 0
+    except Shutdown as exc:
+        return 128 + exc.signum
+    s = summary
+    log.info("%s: accuracy %.2f%% on %d test images; %.0f episodes/s, %.2f ms per step (%.3f ms waiting for messages), "
+             "%.1f consensus rounds (%.2f ms) per batch, %d failed batch(es), %d disagreement(s)",
+             s["mode"], 100 * s["accuracy"], len(test), s["episodes_per_s"], s["step_ms"], s["exchange_ms"],
+             s["consensus_rounds"], s["consensus_ms"], s["failed_batches"], s["disagreements"])
+    if args.summary:
+        Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.summary).write_text(json.dumps(summary, indent=1) + "\n")
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("epochs", "failures")}), file=sys.stdout, flush=True)
+    return 0

@@ -1,0 +1,312 @@
+"""The learner process: joins the agents' trajectories, replays them, updates, broadcasts weights.
+
+Per training batch b it needs three things from the bus: the world's `episodes` (images, initial
+poses, stage), every agent's `trajectory` (actions, log-probs, q_i, weights version) and the
+world's `outcome` (labels; a failed batch is dropped). It then replays the batch through the
+same batched network (learner/replay.py), steps the core trainer's optimizer (Adam over the
+stage's modules, learner/train.make_optimizer), and publishes weights version v+1 and a status
+that acknowledges b and reports the replay check (recorded vs replayed log-probs, staleness).
+
+Versions only rise: the learner checkpoints (learner/checkpoint.py, the core's format, so
+`maic eval` reads it) every `checkpoint_every` updates, before publishing; a restarted learner
+resumes from its last checkpoint with version saved + checkpoint_every, above anything it can have
+published before it died. Weights and status are also queryables, so a process that (re)joins asks
+for them instead of waiting for the next update. In evaluation it only serves a checkpoint's weights.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from agents.config import ModelConfig, WorldConfig
+from agents.graph import Graph
+from agents.lifecycle import Stop
+from agents.net import AgentNet
+from agents.swarm_config import SwarmConfig
+from bus import keys, wire
+from bus.mailbox import Mailbox
+from bus.session import close_session, open_session
+from learner import checkpoint, replay
+from learner.config import TrainConfig
+from learner.train import make_optimizer, stage_of
+
+log = logging.getLogger("maic.learner")
+
+INCOMPLETE_GRACE = 5.0  # seconds a batch the world finished may stay incomplete here before it is skipped
+
+
+class LearnerNode:
+    def __init__(self, cfg: TrainConfig, swarm: SwarmConfig, graph: Graph, net: AgentNet, version: int = 0,
+                 train: bool = True, out: str | Path = "", last_batch: int = -1, optimizer_state: dict | None = None,
+                 stage: int | None = None, note: str = ""):
+        self.cfg = cfg
+        self.swarm = swarm
+        self.run = keys.check_run(swarm.run)
+        self.graph = graph
+        self.n = graph.n
+        self.mix = graph.mix_matrix()
+        self.net = net
+        self.version = version
+        self.training = train
+        self.out = Path(out or cfg.out)
+        self.last_batch = last_batch
+        self.stage = stage if stage is not None else stage_of(cfg, 0)
+        self.epoch = 0
+        self.updates = 0
+        self.box = Mailbox()
+        self.drops = wire.Drops("learner")
+        self.session = None
+        self.opt = make_optimizer(net, self.stage, cfg) if train else None
+        if optimizer_state is not None and self.opt is not None:
+            self.opt.load_state_dict(optimizer_state)
+        self._last: dict[str, Any] = {"loss": 0.0, "reward": 0.0, "logprob_gap": 0.0, "q_gap": 0.0, "staleness": 0}
+        self._note = note
+        self._checked = 0  # updates whose trajectories ran on the version being trained (staleness 0)
+        self._worst_gap = 0.0  # the largest |recorded − replayed log p| among them
+        self._weights_bytes = b""
+        self._status_bytes = b""
+
+    # ----------------------------------------------------------------------------- building
+
+    @classmethod
+    def fresh(cls, cfg: TrainConfig, swarm: SwarmConfig, graph: Graph, channels: int, height: int, width: int,
+              classes: int) -> "LearnerNode":
+        """The network `learner.train.prepare` would build for cfg (same seed, same initial weights)."""
+        torch.manual_seed(cfg.seed)
+        net = AgentNet(cfg.model_config(channels, height, width, classes))
+        return cls(cfg, swarm, graph, net, version=0, train=True, note="fresh weights")
+
+    @classmethod
+    def resume(cls, path: Path, cfg: TrainConfig, swarm: SwarmConfig, graph: Graph) -> "LearnerNode":
+        """Continue from a checkpoint; the version jumps past anything published after it was written."""
+        data = checkpoint.load(path)
+        net = AgentNet(ModelConfig.from_dict(data["model_config"]))
+        net.load_state_dict(data["model"])
+        saved = int(data.get("weights_version", 0))
+        info = data.get("swarm", {})
+        version = saved + max(1, int(info.get("checkpoint_every", swarm.checkpoint_every)))
+        node = cls(cfg, swarm, graph, net, version=version, train=True, out=path.parent,
+                   last_batch=int(info.get("batch", -1)), optimizer_state=data.get("optimizer"),
+                   stage=int(data.get("stage", stage_of(cfg, 0))),
+                   note=f"resumed from {path} (version {saved} saved, now {version})")
+        node.epoch = int(info.get("epoch_index", 0))
+        node.updates = int(info.get("updates", 0))
+        return node
+
+    @classmethod
+    def serving(cls, path: Path, swarm: SwarmConfig, graph: Graph) -> "LearnerNode":
+        """Evaluation: serve a checkpoint's weights under its weights version, never update."""
+        net, data = checkpoint.load_model(path)
+        cfg = TrainConfig.from_dict(data["config"])
+        return cls(cfg, swarm, graph, net, version=int(data.get("weights_version", 0)), train=False,
+                   note=f"serving {path}")
+
+    # ------------------------------------------------------------------------------- the bus
+
+    def _open(self) -> None:
+        import zenoh
+
+        self.session = s = open_session(self.swarm.bus())
+        run = self.run
+        block = zenoh.CongestionControl.BLOCK
+        self._pubs = {
+            "weights": s.declare_publisher(keys.weights(run), congestion_control=block),
+            "status": s.declare_publisher(keys.status(run), congestion_control=block),
+        }
+        self._subs = [
+            s.declare_subscriber(keys.control(run), wire.listener("control", run, self.drops, self._on_control)),
+            s.declare_queryable(keys.weights(run), self._on_query_weights),
+            s.declare_queryable(keys.status(run), self._on_query_status),
+            s.liveliness().declare_subscriber(keys.alive_all(run), self._on_alive),
+        ]
+        if self.training:
+            self._subs += [
+                s.declare_subscriber(keys.episodes(run), wire.listener("episodes", run, self.drops, self._on_episodes)),
+                s.declare_subscriber(keys.trajectories(run),
+                                     wire.listener("trajectory", run, self.drops, self._on_trajectory, keys.sender_of)),
+                s.declare_subscriber(keys.outcome(run), wire.listener("outcome", run, self.drops, self._on_outcome)),
+            ]
+        self._token = s.liveliness().declare_token(keys.alive(run, "learner", 0))
+
+    def _on_control(self, msg: dict) -> None:
+        if msg["command"] == "stop":
+            self.box.put(("stop",), msg["reason"])
+
+    def _on_episodes(self, msg: dict) -> None:
+        if msg["mode"] == "train":
+            self.box.put(("ep", msg["batch"]), msg)
+
+    def _on_trajectory(self, msg: dict) -> None:
+        if not 0 <= msg["sender"] < self.n:
+            raise wire.WireError(f"trajectory from agent {msg['sender']} of a {self.n}-agent swarm")
+        self.box.put(("traj", msg["batch"], msg["sender"]), msg)
+
+    def _on_outcome(self, msg: dict) -> None:
+        if msg["ok"]:
+            self.box.put(("ok", msg["batch"]), (msg, time.monotonic()))
+        else:
+            b = msg["batch"]
+            self.box.discard(lambda k: k[0] in ("ep", "traj") and k[1] == b)
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        who = keys.parse_alive(str(sample.key_expr))
+        if who is None or who[0] != "agent" or sample.kind != zenoh.SampleKind.DELETE:
+            return
+        # the world fails the running batch (its outcome says so) and this learner drops that batch's parts then
+        log.warning("learner: agent %d died (its liveliness token is gone)", who[1])
+
+    def _on_query_weights(self, query) -> None:
+        try:
+            query.reply(keys.weights(self.run), self._weights_bytes)
+        except Exception as exc:  # a query that went away: nothing to do
+            log.debug("weights query: %s", exc)
+
+    def _on_query_status(self, query) -> None:
+        try:
+            query.reply(keys.status(self.run), self._status_bytes)
+        except Exception as exc:
+            log.debug("status query: %s", exc)
+
+    def _broadcast(self, note: str = "") -> None:
+        tensors = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        self._weights_bytes = wire.encode("weights", self.run, 0, version=self.version, batch=self.last_batch,
+                                          model_config=self.net.cfg.to_dict(), tensors=tensors)
+        self._status_bytes = wire.encode("status", self.run, 0, version=self.version, batch=self.last_batch,
+                                         epoch=self.epoch, stage=self.stage, updates=self.updates, note=note, **self._last)
+        self._pubs["weights"].put(self._weights_bytes)
+        self._pubs["status"].put(self._status_bytes)
+
+    # ------------------------------------------------------------------------------ the loop
+
+    def serve(self) -> int:
+        torch.set_num_threads(max(1, self.cfg.threads))
+        try:
+            self._open()
+            log.info("learner up: %s; weights version %d", self._note, self.version)
+            self._broadcast(self._note)
+            while True:
+                b = self._next_batch()
+                if b is not None:
+                    self._update(b)
+        except Stop as stop:
+            log.info("learner: stop (%s) after %d updates; weights version %d", stop, self.updates, self.version)
+            if self.training:
+                log.info("learner: replay check: max |recorded - replayed log p| = %.3g over %d on-policy updates",
+                         self._worst_gap, self._checked)
+            if self.training and self.updates:
+                path = self.save(final=True)
+                log.info("learner: checkpoint %s", path)
+            return 0
+        finally:
+            if self.drops.total:
+                log.warning("learner: %s", self.drops.summary())
+            close_session(self.session)
+
+    def _next_batch(self) -> int | None:
+        """The oldest batch the world finished whose episodes and N trajectories are all here."""
+
+        def ready(items):
+            if ("stop",) in items:
+                raise Stop(items[("stop",)])
+            done = sorted(k[1] for k in items if k[0] == "ok")
+            for b in done:
+                if ("ep", b) in items and all(("traj", b, i) in items for i in range(self.n)):
+                    return b
+                if time.monotonic() - items[("ok", b)][1] > INCOMPLETE_GRACE:
+                    return -1 - b  # give up on b
+            return None
+
+        b = self.box.wait_for(ready, 1.0)
+        if b is None:
+            return None
+        if b < 0:
+            self._skip(-1 - b)
+            return None
+        return b
+
+    def _skip(self, b: int) -> None:
+        missing = ["episodes"] if self.box.get(("ep", b)) is None else []
+        missing += [f"agent {i}'s trajectory" for i in range(self.n) if self.box.get(("traj", b, i)) is None]
+        note = f"batch {b} skipped: {', '.join(missing)} never arrived"
+        log.warning("learner: %s", note)
+        self.box.discard(lambda k: k[0] in ("ep", "traj", "ok") and k[1] == b)
+        self.last_batch = max(self.last_batch, b)
+        self._broadcast(note)
+
+    def _update(self, b: int) -> None:
+        ep = self.box.pop(("ep", b))
+        parts = [self.box.pop(("traj", b, i)) for i in range(self.n)]
+        outcome, _ = self.box.pop(("ok", b))
+        self.box.discard(lambda k: k[0] in ("ep", "traj", "ok") and k[1] < b)
+        try:
+            traj = replay.join(b, ep["images"], outcome["labels"], ep["poses0"], parts, [p["version"] for p in parts],
+                               ep["policy"])
+            if int(traj.labels.min()) < 0 or int(traj.labels.max()) >= self.net.cfg.classes:
+                raise ValueError(f"batch {b}: labels outside 0..{self.net.cfg.classes - 1}")
+        except (ValueError, RuntimeError) as exc:
+            self.drops.drop("trajectory", str(exc))
+            self.last_batch = max(self.last_batch, b)
+            self._broadcast(f"batch {b} skipped: {exc}")
+            return
+        if ep["epoch"] > self.epoch:
+            self.save(epoch_file=True)
+            self.epoch = ep["epoch"]
+        if ep["stage"] != self.stage:
+            self.stage = ep["stage"]
+            self.opt = make_optimizer(self.net, self.stage, self.cfg)
+            log.info("learner: stage %d", self.stage)
+        wcfg = WorldConfig(window=ep["window"], stride=ep["stride"], horizon=ep["horizon"], layout=self.cfg.layout)
+        self.net.train()
+        rep = replay.replay(self.net, traj, self.mix, wcfg, self.cfg.reward, self.cfg.baseline, ep["communicate"])
+        self.opt.zero_grad(set_to_none=True)
+        rep.loss.backward()
+        self.opt.step()
+        g = replay.gaps(traj, rep)
+        staleness = self.version - traj.version
+        if staleness == 0:
+            self._checked += 1
+            self._worst_gap = max(self._worst_gap, g["logprob_gap"])
+        self.version += 1
+        self.updates += 1
+        self.last_batch = b
+        self._last = {"loss": float(rep.loss.detach()), "reward": float(rep.reward.detach().mean()),
+                      "logprob_gap": g["logprob_gap"], "q_gap": g["q_gap"], "staleness": staleness}
+        note = ""
+        if g["pose_mismatches"]:
+            note = f"batch {b}: {g['pose_mismatches']} replayed poses differ from the recorded ones"
+            log.warning("learner: %s", note)
+        elif staleness:
+            note = f"batch {b} ran on version {traj.version}, {staleness} behind (importance ratio {g['importance_ratio']:.3f})"
+        if self.updates % max(1, self.swarm.checkpoint_every) == 0:
+            self.save()
+        self._broadcast(note)
+
+    # --------------------------------------------------------------------------- checkpoints
+
+    def payload(self) -> dict[str, Any]:
+        """The core trainer's checkpoint keys (so `maic eval` reads it) plus the swarm's bookkeeping."""
+        return {
+            "config": self.cfg.to_dict(),
+            "model_config": self.net.cfg.to_dict(),
+            "model": self.net.state_dict(),
+            "optimizer": self.opt.state_dict() if self.opt is not None else {},
+            "stage": self.stage,
+            "epoch": self.epoch,
+            "weights_version": self.version,
+            "torch_rng": torch.get_rng_state(),
+            "metrics": dict(self._last),
+            "swarm": {"batch": self.last_batch, "updates": self.updates, "epoch_index": self.epoch,
+                      "checkpoint_every": max(1, self.swarm.checkpoint_every)},
+        }
+
+    def save(self, epoch_file: bool = False, final: bool = False) -> Path:
+        payload = self.payload()
+        if epoch_file or final:
+            checkpoint.save(self.out / f"epoch{self.epoch + 1:03d}.pt", payload)
+        return checkpoint.save(self.out / "last.pt", payload)

@@ -1,0 +1,224 @@
+"""`maic experiment` (learner/experiments/, deploy/experiment_cli.py) at the smoke budget.
+
+Every experiment runs once, tiny, on the first images of MNIST: its run folder must hold its
+PNG figures and a results table (Markdown and CSV) with the expected rows and columns. Then the
+resume contract: a finished cell is skipped, a cell without its done marker is finished from its
+last.pt, and finishing it after an interruption gives what an uninterrupted run gave.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from agents.config import WorldConfig
+from agents.data import load_dataset
+from agents.net import AgentNet
+from agents.config import ModelConfig
+from deploy.show import seen_mask
+from learner.evaluate import eval_poses
+from learner.experiments import EXPERIMENTS, common, get, masks
+from learner.experiments.runner import estimate, run_experiment
+from learner.experiments.table import Table, to_markdown, write
+from learner.rollout import rollout
+
+DATA = os.environ.get("MAIC_DATA_DIR", "/work/shared/data")
+needs_mnist = pytest.mark.skipif(not (Path(DATA) / "MNIST" / "raw").is_dir(), reason=f"MNIST not under {DATA}")
+
+ACCURACY = ("random_walk", "policy")
+# experiment -> (figures, CSV columns, number of rows)
+EXPECTED = {
+    "sweep": (("sweep_heatmaps.png", "sweep_curves.png"),
+              ["window", "horizon", "random_walk", "policy", "policy_sampled", "error_reduction", "epochs", "train_seconds"], 20),
+    "baselines": (("baselines.png", "baselines_masked.png"), ["method", "accuracy", "epochs", "train_seconds"], 4),
+    "communication": (("communication.png",),
+                      ["messages", "random_walk", "policy", "policy_sampled", "error_reduction", "train_seconds"], 2),
+    "agents": (("agents.png", "agents_curves.png"),
+               ["graph", "agents", "random_walk", "policy", "policy_sampled", "error_reduction", "cell", "train_seconds"], 12),
+    "messages": (("messages_tsne.png",), ["time", "points", "knn_accuracy", "method"], 2),
+    "generalization": (("generalization.png",), ["test", "trained", "executed", "random_walk", "policy", "as_trained"], 12),
+}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def data():
+    # the smoke budgets use the first few hundred images; the first 1,000 give the same runs
+    train = load_dataset("mnist", True, DATA, download=False).subset(1000)
+    test = load_dataset("mnist", False, DATA, download=False).subset(1000)
+    return train, test
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Run folders of the smoke runs done so far, by experiment."""
+    return {"root": tmp_path_factory.mktemp("experiments")}
+
+
+def smoke(name: str, data, runs) -> Path:
+    if name not in runs:
+        train, test = data
+        outcome = run_experiment(name, "smoke", runs["root"] / name, train_set=train, test_set=test)
+        runs[name] = outcome
+    return runs[name].out
+
+
+def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames or []), list(reader)
+
+
+# ------------------------------------------------------------------------- every experiment
+
+
+@needs_mnist
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_smoke_run_writes_figures_and_table(name, data, runs):
+    out = smoke(name, data, runs)
+    figures, columns, count = EXPECTED[name]
+    for figure in figures:
+        png = out / figure
+        assert png.is_file(), figure
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header, rows = read_csv(out / "results.csv")
+    assert header == columns
+    assert len(rows) == count
+    md = (out / "results.md").read_text().splitlines()
+    table_lines = [line for line in md if line.startswith("|")]
+    assert len(table_lines) == count + 2  # header, rule, rows
+    for row in rows:
+        for key in ACCURACY + ("accuracy", "knn_accuracy"):
+            if row.get(key):
+                assert 0.0 <= float(row[key]) <= 100.0, (key, row)
+    summary = json.loads((out / "experiment.json").read_text())
+    cells = get(name).cells(get(name).BUDGETS["smoke"])
+    assert summary["cells"] == [c.name for c in cells]
+    assert runs[name].computed == [c.name for c in cells] and runs[name].skipped == []
+    for cell in cells:
+        assert (out / "cells" / cell.name / "result.json").is_file()
+
+
+@needs_mnist
+def test_sweep_grid_and_undefined_error_reduction(data, runs):
+    _, rows = read_csv(smoke("sweep", data, runs) / "results.csv")
+    sweep = get("sweep")
+    assert [(int(r["window"]), int(r["horizon"])) for r in rows] == [(f, T) for f in sweep.WINDOWS for T in sweep.HORIZONS]
+    for r in rows:
+        if r["horizon"] == "1":
+            assert r["error_reduction"] == ""  # no moves, no policy: undefined
+            assert r["epochs"] == "1"  # T=1 skips the policy stage
+        else:
+            assert r["error_reduction"] != "" or float(r["random_walk"]) == 100.0
+
+
+@needs_mnist
+def test_agents_share_the_cells_where_the_graphs_coincide(data, runs):
+    _, rows = read_csv(smoke("agents", data, runs) / "results.csv")
+    cell = {(r["graph"], int(r["agents"])): r["cell"] for r in rows}
+    assert cell[("directed-ring", 2)] == cell[("complete", 2)] == "complete_N2"
+    assert cell[("directed-ring", 3)] == "directed-ring_N3"
+
+
+# ----------------------------------------------------------------------------------- resume
+
+
+@needs_mnist
+def test_resume_recomputes_only_the_missing_cell(data, runs, tmp_path):
+    original = smoke("communication", data, runs)
+    out = tmp_path / "communication"
+    shutil.copytree(original, out)
+    kept = out / "cells" / "with_messages"
+    kept_stamps = {p.name: p.stat().st_mtime_ns for p in kept.iterdir()}
+    redo = out / "cells" / "without_messages"
+    before = json.loads((redo / "result.json").read_text())
+
+    # interrupted after epoch 1 of 2: no done marker, last.pt is the first epoch's checkpoint
+    (redo / "result.json").unlink()
+    shutil.copy(redo / "epoch001.pt", redo / "last.pt")
+    first_epoch = (redo / "epoch001.pt").stat().st_mtime_ns
+    train, test = data
+    outcome = run_experiment("communication", "smoke", out, train_set=train, test_set=test)
+
+    assert outcome.computed == ["without_messages"] and outcome.skipped == ["with_messages"]
+    assert {p.name: p.stat().st_mtime_ns for p in kept.iterdir()} == kept_stamps  # untouched
+    assert (redo / "epoch001.pt").stat().st_mtime_ns == first_epoch  # epoch 1 not retrained
+    assert [json.loads(line)["epoch"] for line in (redo / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+    after = json.loads((redo / "result.json").read_text())
+    for key in ("walk", "greedy", "sample"):
+        assert after[key] == before[key]  # resuming continues exactly as the uninterrupted run
+
+    again = run_experiment("communication", "smoke", out, train_set=train, test_set=test)
+    assert again.computed == [] and again.skipped == ["with_messages", "without_messages"]
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "train_seconds"} for r in rows]  # noqa: E731
+    assert strip(read_csv(out / "results.csv")[1]) == strip(read_csv(original / "results.csv")[1])
+
+
+@needs_mnist
+def test_a_run_folder_refuses_other_settings(data, runs, tmp_path):
+    out = tmp_path / "communication"
+    shutil.copytree(smoke("communication", data, runs), out)
+    train, test = data
+    other = get("communication").BUDGETS["smoke"].with_(rollouts=3)
+    with pytest.raises(ValueError, match="other settings"):
+        run_experiment("communication", other, out, train_set=train, test_set=test)
+
+
+# ------------------------------------------------------------------------ the building blocks
+
+
+def test_walk_poses_are_the_evaluators_random_walks():
+    """The CNN's test masks are the windows evaluate(policy="uniform") visits, batch by batch."""
+    cfg = WorldConfig(window=4, horizon=5, layout="inner-random")
+    net = AgentNet(ModelConfig(window=4))
+    images = torch.rand(7, 1, 28, 28)
+    poses0 = eval_poses(cfg, 7, 3, 28, 28, seed=5)
+    mix = torch.full((3, 3), 0.5).fill_diagonal_(0)
+    ours = masks.walk_poses(cfg, poses0, 28, 28, torch.Generator().manual_seed(6), batch=4)
+    gen = torch.Generator().manual_seed(6)
+    theirs = [rollout(net, images[s : s + 4], poses0[s : s + 4, None], mix, cfg, "uniform", generator=gen).poses[:, :, 0]
+              for s in (0, 4)]
+    assert torch.equal(ours, torch.cat(theirs, dim=1))
+    seen = masks.seen_masks(ours, 28, 28, 4)
+    for k in range(7):
+        assert torch.equal(seen[k], seen_mask(ours[:, k], 28, 28, 4))
+
+
+def test_quick_fits_half_an_hour_and_paper_is_the_papers_protocol():
+    for name in EXPERIMENTS:
+        assert estimate(name, "quick") <= 30 * 60, name
+        module = get(name)
+        paper = module.BUDGETS["paper"]
+        assert (paper.epochs_walk, paper.epochs_policy, paper.batch_size, paper.train_subset, paper.test_subset) == (30, 20, 64, 0, 0)
+        for cell in module.cells(paper):
+            assert cell.cfg.rollouts == module.PAPER_ROLLOUTS and cell.cfg.reward == common.recommended().reward
+
+
+def test_error_reduction_and_tables(tmp_path):
+    assert common.error_reduction(0.8, 0.9) == pytest.approx(0.5)
+    assert common.error_reduction(1.0, 1.0) is None
+    table = Table([("a", "A"), ("b", "B (%)")], [{"a": "x", "b": 12.345}, {"a": "y", "b": None}])
+    assert "| x | 12.35 |" in to_markdown(table) and "| y | n/a |" in to_markdown(table)
+    md, path = write(table, tmp_path)
+    assert path.read_text().splitlines() == ["a,b", "x,12.3450", "y,"]
+
+
+@needs_mnist
+def test_cli(tmp_path, capsys, monkeypatch):
+    from deploy.cli import main
+
+    assert main(["experiment", "all", "--estimate"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == len(EXPERIMENTS)
+    monkeypatch.setenv("MAIC_DATA_DIR", DATA)
+    assert main(["experiment", "messages", "--budget", "smoke", "--out", str(tmp_path / "m")]) == 0
+    assert capsys.readouterr().out.strip() == str(tmp_path / "m" / "results.md")
+    assert (tmp_path / "m" / "messages_tsne.png").is_file()

@@ -1,0 +1,165 @@
+"""agents/net.py and agents/step.py shapes, GatedCell == nn.LSTMCell, and gradient flow into every module."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from agents import step as agent_step
+from agents import world
+from agents.config import ModelConfig, WorldConfig
+from agents.graph import load_graph
+from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet, GatedCell
+from learner.loss import generalized_pg_loss, reward
+from learner.rollout import rollout
+
+CFG = ModelConfig(window=3, channels=2, image_height=11, image_width=9, hidden=8, message=5, classes=7, conv1=4, conv2=6)
+
+
+def _net(cfg=CFG, seed=0):
+    torch.manual_seed(seed)
+    return AgentNet(cfg)
+
+
+def test_modules_cover_every_parameter():
+    net = _net()
+    grouped = {id(p) for p in net.parameters_of(PERCEPTION_MODULES + DECISION_MODULES)}
+    assert grouped == {id(p) for p in net.parameters()}
+    assert set(PERCEPTION_MODULES).isdisjoint(DECISION_MODULES)
+
+
+def test_perceive_step_predict_shapes():
+    net = _net()
+    n, n_m = CFG.hidden, CFG.message
+    G, L, K = 5, 3, 4  # groups, local agents per group, senders in the inbox
+    rows = G * L
+    obs = torch.rand(rows, CFG.channels, CFG.window, CFG.window)
+    pose = torch.rand(rows, 2) * 2 - 1
+    both = agent_step.perceive(net, obs, pose, decide=True)
+    belief_only = agent_step.perceive(net, obs, pose, decide=False)
+    assert both.shape == (rows, 8 * n) and belief_only.shape == (rows, 4 * n)
+    assert torch.allclose(both[:, : 4 * n], belief_only, atol=1e-6)
+
+    state = agent_step.initial_state(rows, n)
+    assert all(s.shape == (rows, n) and not s.any() for s in state)
+    inbox = torch.rand(G, K, n_m)
+    mix = torch.rand(L, K)
+    out = agent_step.step(net, state, both, inbox, mix, decide=True)
+    assert all(s.shape == (rows, n) for s in out.state)
+    assert out.message.shape == (rows, n_m)
+    assert out.logits.shape == (rows, CFG.actions)
+    assert agent_step.predict(net, out.state).shape == (rows, CFG.classes)
+
+    walk = agent_step.step(net, out.state, belief_only, inbox, mix, decide=False)
+    assert walk.logits is None
+    assert torch.equal(walk.state.hd, out.state.hd) and torch.equal(walk.state.cd, out.state.cd)
+    assert not torch.equal(walk.state.c, out.state.c)
+    assert agent_step.zero_inbox(G, K, n_m).shape == (G, K, n_m)
+
+
+def test_mix_messages_averages_decoded_inbox_per_local_agent():
+    net = _net()
+    G, L, K = 2, 3, 4
+    inbox = torch.rand(G, K, CFG.message)
+    mix = torch.rand(L, K)
+    got = agent_step.mix_messages(net, inbox, mix).view(G, L, -1)
+    for g in range(G):
+        for l in range(L):
+            want = sum(mix[l, k] * net.decoder(inbox[g, k]) for k in range(K))
+            assert torch.allclose(got[g, l], want, atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [1, 5, 16])
+def test_gated_cell_equals_lstm_cell(n):
+    torch.manual_seed(n)
+    ref = torch.nn.LSTMCell(3 * n, n)
+    cell = GatedCell(n)
+    w = ref.weight_ih.detach()
+    with torch.no_grad():
+        cell.percept_weight.copy_(torch.cat([w[:, :n], w[:, 2 * n :]], dim=1))  # [b | λ] columns
+        cell.recurrent_weight.copy_(torch.cat([w[:, n : 2 * n], ref.weight_hh], dim=1))  # [d̄ | h]
+        cell.bias.copy_(ref.bias_ih + ref.bias_hh)
+    rows = 6
+    b, dbar, lam = torch.randn(rows, n), torch.randn(rows, n), torch.randn(rows, n)
+    h, c = torch.randn(rows, n), torch.randn(rows, n)
+    pre = F.linear(torch.cat([b, lam], dim=1), cell.percept_weight, cell.bias)
+    got_h, got_c = cell(pre, dbar, h, c)
+    want_h, want_c = ref(torch.cat([b, dbar, lam], dim=1), (h, c))
+    assert torch.allclose(got_h, want_h, atol=1e-6, rtol=0)
+    assert torch.allclose(got_c, want_c, atol=1e-6, rtol=0)
+
+
+def test_gated_cell_shapes_and_init_scale():
+    n = 10
+    cell = GatedCell(n)
+    assert cell.percept_weight.shape == (4 * n, 2 * n)
+    assert cell.recurrent_weight.shape == (4 * n, 2 * n)
+    assert cell.bias.shape == (4 * n,)
+    bound = 1 / n**0.5  # nn.LSTMCell's uniform(-1/sqrt(n), 1/sqrt(n)); bias is a sum of two
+    assert cell.percept_weight.abs().max() <= bound and cell.recurrent_weight.abs().max() <= bound
+    assert cell.bias.abs().max() <= 2 * bound
+
+
+def _sampled_loss_parts(net, seed=0):
+    """A sampled rollout (N=3, complete graph, T=4, R=2) on random images: (log p, r)."""
+    cfg = net.cfg
+    g = torch.Generator().manual_seed(seed)
+    B, R, N = 3, 2, 3
+    images = torch.rand(B, cfg.channels, cfg.image_height, cfg.image_width, generator=g)
+    labels = torch.randint(0, cfg.classes, (B,), generator=g)
+    wcfg = WorldConfig(window=cfg.window, stride=2, horizon=4, layout="random")
+    poses0 = world.initial_poses("random", B * R, N, cfg.image_height, cfg.image_width, cfg.window, g).view(B, R, N, 2)
+    mix = load_graph("complete", N).mix_matrix()
+    out = rollout(net, images, poses0, mix, wcfg, "sample", generator=g)
+    return out.log_prob, reward(out.q_bar, labels, "l2")
+
+
+def _grads(net):
+    return {name: p.grad for name, p in net.named_parameters()}
+
+
+def _nonzero(grad):
+    return grad is not None and bool(grad.abs().sum() > 0)
+
+
+def test_generalized_pg_loss_reaches_every_parameter():
+    net = _net()
+    log_prob, r = _sampled_loss_parts(net)
+    generalized_pg_loss(log_prob, r).backward()
+    dead = [name for name, grad in _grads(net).items() if not _nonzero(grad)]
+    assert not dead, f"no gradient reaches {dead}"
+
+
+def test_decision_learns_only_through_log_prob_and_predict_only_through_reward():
+    net = _net()
+    log_prob, r = _sampled_loss_parts(net)
+    # the reward's own term: perception, communication and prediction, never the decision modules
+    (-r.mean()).backward(retain_graph=True)
+    for name, grad in _grads(net).items():
+        module = name.split(".")[0]
+        if module in DECISION_MODULES:
+            assert not _nonzero(grad), name
+        else:
+            assert _nonzero(grad), name
+    net.zero_grad(set_to_none=True)
+    # the REINFORCE term: every module that shapes π (so not the predictor)
+    (-(log_prob * r.detach()).mean()).backward()
+    for name, grad in _grads(net).items():
+        if name.startswith("predict."):
+            assert not _nonzero(grad), name
+        else:
+            assert _nonzero(grad), name
+
+
+def test_random_walk_gives_the_decision_modules_no_gradient():
+    net = _net()
+    cfg = net.cfg
+    B, R, N = 2, 2, 2
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(B, cfg.channels, cfg.image_height, cfg.image_width, generator=g)
+    poses0 = torch.zeros(B, R, N, 2, dtype=torch.long)
+    out = rollout(net, images, poses0, load_graph("complete", N).mix_matrix(), WorldConfig(window=3, horizon=3), "uniform", generator=g)
+    assert not out.log_prob.any()
+    generalized_pg_loss(out.log_prob, reward(out.q_bar, torch.tensor([1, 2]))).backward()
+    for name, grad in _grads(net).items():
+        assert _nonzero(grad) == (name.split(".")[0] in PERCEPTION_MODULES), name

@@ -1,0 +1,495 @@
+"""The distributed swarm (agents/node.py, agents/world_node.py, learner/server.py, deploy/swarm.py).
+
+Equivalence with the vectorized evaluator, replay == the vectorized trainer's gradient, training
+raises accuracy, consensus over the bus, and faults: SIGKILL of an agent (with and without a
+restart), garbage on every key, a learner restart. Each swarm is real: one OS process per agent,
+the world and the learner, talking over Zenoh on loopback.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agents.data import load_dataset
+from agents.graph import GraphError, Graph, load_graph
+from learner.evaluate import evaluate
+
+DATA = os.environ.get("MAIC_DATA_DIR", "/work/shared/data")
+TEST_IMAGES = 1000
+
+
+def _have_mnist() -> bool:
+    return (Path(DATA) / "MNIST" / "raw").is_dir()
+
+
+needs_mnist = pytest.mark.skipif(not _have_mnist(), reason=f"MNIST not under {DATA}")
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+
+class Swarm:
+    """`maic swarm ...` in the background; its stderr lines kept with their arrival times."""
+
+    def __init__(self, *args: str, cwd: Path):
+        env = {**os.environ, "MAIC_DATA_DIR": DATA, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "swarm", *args], cwd=str(cwd), env=env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: list[tuple[float, str]] = []
+        self.stdout = ""
+        self._cond = threading.Condition()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self._out_reader = threading.Thread(target=self._read_stdout, daemon=True)
+        self._out_reader.start()
+
+    def _read_stdout(self) -> None:
+        self.stdout = self.proc.stdout.read()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            with self._cond:
+                self.lines.append((time.monotonic(), line.rstrip("\n")))
+                self._cond.notify_all()
+
+    def wait_line(self, pattern: str, timeout: float = 60.0, after: float = 0.0) -> tuple[float, re.Match]:
+        rx = re.compile(pattern)
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for when, line in self.lines:
+                    m = rx.search(line)
+                    if m and when >= after:
+                        return when, m
+                left = deadline - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None and not self._reader.is_alive():
+                    raise AssertionError(f"no line matching {pattern!r}; output:\n{self.text()}")
+                self._cond.wait(min(left, 0.2))
+
+    def pid(self, name: str) -> int:
+        return int(self.wait_line(rf"started {name} \(pid (\d+)\)")[1].group(1))
+
+    def pids(self) -> list[int]:
+        return [int(m.group(1)) for _, line in list(self.lines) if (m := re.search(r"\(pid (\d+)\)", line))]
+
+    def finish(self, timeout: float = 120.0) -> int:
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"swarm still running after {timeout} s; output:\n{self.text()}")
+        self._reader.join(5)
+        self._out_reader.join(5)
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def text(self) -> str:
+        return "\n".join(line for _, line in list(self.lines))
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead too
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.fixture
+def swarm(tmp_path):
+    """Start swarms with swarm(*args); every one is stopped at the end and must leave no process behind."""
+    started: list[Swarm] = []
+
+    def start(*args: str) -> Swarm:
+        s = Swarm(*args, cwd=tmp_path)
+        started.append(s)
+        return s
+
+    yield start
+    for s in started:
+        s.kill()
+        deadline = time.monotonic() + 10
+        while any(alive(p) for p in s.pids()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = [p for p in s.pids() if alive(p)]
+        for p in left:
+            os.kill(p, signal.SIGKILL)
+        assert not left, f"orphan processes {left}"
+
+
+def read_predictions(path: Path) -> tuple[list[int], list[int]]:
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    return [int(r["label"]) for r in rows], [int(r["predicted"]) for r in rows]
+
+
+@pytest.fixture(scope="module")
+def test_set():
+    return load_dataset("mnist", False, DATA, download=False)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A small checkpoint of the core trainer (3 agents): some perception and a policy that moves."""
+    from learner.config import TrainConfig
+    from learner.train import train
+
+    out = tmp_path_factory.mktemp("ckpt")
+    cfg = TrainConfig(agents=3, graph="complete", train_subset=1024, test_subset=100, epochs_walk=1, epochs_policy=1,
+                      rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=DATA, download=False, threads=1,
+                      out=str(out), progress=False)
+    return train(cfg)
+
+
+def vectorized(checkpoint: Path, test_set, graph: str, agents: int, count: int):
+    from learner.checkpoint import load_model
+    from learner.config import TrainConfig
+
+    net, data = load_model(checkpoint)
+    cfg = TrainConfig.from_dict(data["config"])
+    mix = load_graph(graph, agents).mix_matrix()
+    images, labels = test_set.images[:count], test_set.labels[:count]
+    ev = evaluate(net, images, labels, mix, cfg.world_config(), agents, "greedy", seed=0, communicate=cfg.communicate)
+    return ev, net, cfg, mix
+
+
+# -------------------------------------------------------------------------------- equivalence
+
+
+@needs_mnist
+@pytest.mark.parametrize("graph", ["directed-ring", "complete"])
+def test_swarm_eval_predicts_like_the_vectorized_evaluator(graph, checkpoint, test_set, swarm, tmp_path):
+    pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
+    s = swarm("--eval", str(checkpoint), "--agents", "3", "--graph", graph, "--test-subset", str(TEST_IMAGES),
+              "--predictions", str(pred_csv), "--summary", str(summary))
+    assert s.finish() == 0, s.text()
+    labels, predicted = read_predictions(pred_csv)
+    ev, *_ = vectorized(checkpoint, test_set, graph, 3, TEST_IMAGES)
+    assert labels == test_set.labels[:TEST_IMAGES].tolist()
+    disagree = [i for i, (p, q) in enumerate(zip(predicted, ev.predicted.tolist())) if p != q]
+    assert not disagree, f"{len(disagree)} of {TEST_IMAGES} images differ: {disagree[:20]}"
+    fig = json.loads(summary.read_text())
+    assert fig["failed_batches"] == 0 and fig["disagreements"] == 0 and fig["episodes"] == TEST_IMAGES
+    assert abs(fig["accuracy"] - ev.accuracy) < 1e-9
+
+
+# -------------------------------------------------------------------------------- the replay
+
+
+@pytest.mark.parametrize("policy", ["sample", "uniform"])
+def test_replayed_update_equals_the_vectorized_trainers(policy):
+    """Trajectories as the agents send them (split per agent, through the wire codec) replay to the
+    vectorized trainer's gradient for the same episodes."""
+    from agents.config import ModelConfig, WorldConfig
+    from agents.net import AgentNet
+    from bus import wire
+    from learner import replay
+    from learner.config import TrainConfig
+    from learner.loss import generalized_pg_loss, reward
+    from learner.rollout import rollout
+    from learner.train import make_optimizer
+
+    torch.manual_seed(0)
+    B, R, N = 6, 3, 3
+    cfg = TrainConfig(agents=N, rollouts=R)
+    wcfg = WorldConfig(window=4, horizon=5, layout="inner-random")
+    net = AgentNet(ModelConfig(window=4, hidden=32, message=8))
+    make_optimizer(net, 2 if policy == "sample" else 1, cfg)  # the stage's requires_grad flags, as the trainer sets them
+    graph = load_graph("directed-ring", N)
+    mix = graph.mix_matrix()
+    gen = torch.Generator().manual_seed(3)
+    images, labels = torch.rand(B, 1, 28, 28, generator=gen), torch.randint(0, 10, (B,), generator=gen)
+    from agents import world
+
+    p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, 4, gen).view(B, R, N, 2)
+
+    out = rollout(net, images, p0, mix, wcfg, policy, generator=gen)
+    loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, "l2"))
+    params = [p for p in net.parameters() if p.requires_grad]
+    want = torch.autograd.grad(loss, params)
+
+    G = B * R
+    parts = []
+    for i in range(N):  # what agent i publishes: its rows of poses, actions, log p and q
+        lp = torch.zeros(G) if policy == "uniform" else _per_agent(net, images, p0, mix, wcfg, out.actions)[:, :, i].reshape(G)
+        raw = wire.encode("trajectory", "t", i, batch=0, version=5, policy=policy,
+                          poses=out.poses[:, :, :, i].reshape(-1, G, 2), actions=out.actions[:, :, :, i].reshape(-1, G),
+                          log_prob=lp.detach(), q=out.q[:, :, i].reshape(G, -1).detach())
+        parts.append(wire.decode("trajectory", raw, run="t", sender=i))
+    traj = replay.join(0, images, labels, p0, parts, [p["version"] for p in parts], policy)
+    rep = replay.replay(net, traj, mix, wcfg, "l2")
+    got = torch.autograd.grad(rep.loss, params)
+    assert abs(rep.loss.item() - loss.item()) < 1e-6
+    worst = max((a - b).abs().max().item() for a, b in zip(want, got))
+    assert worst < 1e-5, worst
+    gaps = replay.gaps(traj, rep)
+    assert gaps["pose_mismatches"] == 0 and gaps["logprob_gap"] < 1e-5 and gaps["q_gap"] < 1e-5
+
+
+def _per_agent(net, images, p0, mix, wcfg, actions):
+    """Each agent's own Σ_t log π(a_t) (B, R, N): the rollout loop, keeping the agents apart."""
+    from agents import step as agent_step
+    from agents import world
+
+    B, R, N, _ = p0.shape
+    T, f = wcfg.horizon, wcfg.window
+    _, _, H, W = images.shape
+    G, rows = B * R, B * R * N
+    idx = torch.arange(B).repeat_interleave(R * N)
+    pose = p0.reshape(rows, 2)
+    state = agent_step.initial_state(rows, net.cfg.hidden)
+    inbox = agent_step.zero_inbox(G, N, net.cfg.message)
+    lp = torch.zeros(rows)
+    with torch.no_grad():
+        for t in range(T):
+            obs = world.observe(images, idx, pose, f)
+            out = agent_step.step(net, state, agent_step.perceive(net, obs, world.normalise_pose(pose, H, W, f)), inbox, mix)
+            state, inbox = out.state, out.message.view(G, N, -1)
+            if t == T - 1:
+                break
+            a = actions[t].reshape(rows)
+            lp = lp + torch.log_softmax(out.logits, 1).gather(1, a[:, None]).squeeze(1)
+            pose = world.move(pose, a, wcfg.move, H, W, f)
+    return lp.view(B, R, N)
+
+
+# -------------------------------------------------------------------------------- training
+
+
+@needs_mnist
+def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_set):
+    out = tmp_path / "run"
+    s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "4096", "--test-subset", "500",
+              "--epochs-walk", "1", "--epochs-policy", "0", "--rollouts", "2", "--lr", "0.003", "--reward", "ce",
+              "--out", str(out))
+    assert s.finish(timeout=150) == 0, s.text()
+    rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
+    before, after = rows[0]["test_greedy"], rows[-1]["test_greedy"]
+    assert after > before + 0.05, (before, after)
+    # the learner replayed exactly what the agents did (same weights version: on-policy)
+    gap = float(s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+) over (\d+)")[1].group(1))
+    assert gap < 1e-4
+    # the swarm-trained checkpoint is a core checkpoint: the vectorized evaluator agrees with the swarm's test accuracy
+    from learner.checkpoint import load_model
+
+    net, data = load_model(out / "last.pt")
+    assert data["weights_version"] == 4096 // 64
+    ev, *_ = vectorized(out / "last.pt", test_set, "complete", 2, 500)
+    assert abs(ev.accuracy - after) < 1e-9
+
+
+# -------------------------------------------------------------------------------- consensus
+
+
+@st.composite
+def strong_digraphs(draw) -> Graph:
+    n = draw(st.integers(2, 6))
+    order = draw(st.permutations(list(range(n))))
+    edges = {(order[k], order[(k + 1) % n]) for k in range(n)}  # a Hamiltonian cycle: strongly connected
+    extra = draw(st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=2 * n))
+    edges |= {(a, b) for a, b in extra if a != b}
+    return Graph(n, tuple(sorted(edges)), "hypothesis")
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_consensus_over_the_bus_reaches_the_exact_average(data):
+    """Agent nodes on random strongly connected digraphs, each in its own thread, over one Zenoh hub."""
+    from agents.consensus import ratio_consensus
+    from agents.node import AgentNode
+    from agents.swarm_config import SwarmConfig
+    from bus.session import BusConfig, close_session, free_port, open_session
+
+    graph = data.draw(strong_digraphs())
+    seed = data.draw(st.integers(0, 1000))
+    q = torch.randn(graph.n, 5, 10, generator=torch.Generator().manual_seed(seed))
+    swarm = SwarmConfig(run=f"c{seed}", hub=f"tcp/127.0.0.1:{free_port()}", tol=1e-6, step_timeout=10)
+    session = open_session(BusConfig(hub=swarm.hub, serve_hub=True, listen=""))
+    try:
+        nodes = [AgentNode(i, graph, swarm) for i in range(graph.n)]
+        for node in nodes:
+            node.session = session
+            node._declare(session)
+        results: dict[int, object] = {}
+
+        def run(node):
+            try:
+                results[node.i] = node.agree(0, q[node.i])
+            except Exception as exc:  # reported below
+                results[node.i] = exc
+
+        threads = [threading.Thread(target=run, args=(node,)) for node in nodes]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(30)
+    finally:
+        close_session(session)
+    assert all(not isinstance(r, Exception) for r in results.values()), results
+    mean = q.double().mean(0)
+    want = ratio_consensus(q.double(), graph.n, graph.edges, tol=1e-6, window=nodes[0].window)
+    for i, r in results.items():
+        assert r.converged and r.rounds == want.rounds
+        assert (r.value - mean).abs().max() < 1e-6
+        assert torch.equal(r.classes, results[0].classes)  # every agent ends with the same class
+    assert torch.equal(results[0].classes, mean.argmax(-1))
+
+
+def test_graphs_that_are_not_strongly_connected_are_refused(tmp_path):
+    path = tmp_path / "chain.json"
+    path.write_text(json.dumps({"nodes": 4, "edges": [[0, 1], [1, 0], [1, 2], [2, 3], [3, 2]]}))  # {2, 3} never reach {0, 1}
+    with pytest.raises(GraphError, match="not strongly connected"):
+        load_graph(str(path), 4)
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--train", "--agents", "4", "--graph", str(path)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "not strongly connected" in proc.stderr and "started" not in proc.stderr
+
+
+# ------------------------------------------------------------------------------------ faults
+
+
+def _sigkill_mid_episode(s: Swarm, name: str) -> float:
+    """Freeze the process (so the batch in progress stalls on it), then SIGKILL it; the kill's time."""
+    pid = s.pid(name)
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(0.3)
+    os.kill(pid, signal.SIGKILL)
+    return time.monotonic()
+
+
+@needs_mnist
+def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint, test_set, swarm, tmp_path):
+    pred_csv = tmp_path / "pred.csv"
+    count = 3000
+    s = swarm("--eval", str(checkpoint), "--agents", "3", "--graph", "complete", "--test-subset", str(count),
+              "--restarts", "1", "--predictions", str(pred_csv))
+    s.wait_line(r"\[agent 1\] agent 1: weights version")  # the evaluation is under way
+    killed = _sigkill_mid_episode(s, "agent 1")
+    noticed, _ = s.wait_line(r"\[world\] agent 1 died", after=killed - 0.05)
+    assert noticed - killed < 1.0
+    s.wait_line(r"\[world\] batch \d+ failed: agent 1 died during batch \d+", after=killed - 0.05)
+    s.wait_line(r"\[learner\] learner: agent 1 died", after=killed - 0.05)
+    s.wait_line(r"agent 1 died \(killed by SIGKILL\); restarting it")
+    s.wait_line(r"\[world\] agent 1 is back")
+    assert s.finish() == 0, s.text()
+    _, predicted = read_predictions(pred_csv)
+    ev, *_ = vectorized(checkpoint, test_set, "complete", 3, count)
+    assert predicted == ev.predicted.tolist()  # the failed batch ran again: nothing lost, nothing changed
+
+
+@needs_mnist
+def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
+    s = swarm("--eval", str(checkpoint), "--agents", "3", "--graph", "complete", "--test-subset", "10000")
+    s.wait_line(r"\[agent 2\] agent 2: weights version")
+    _sigkill_mid_episode(s, "agent 2")
+    assert s.finish(timeout=60) == 1
+    s.wait_line(r"maic swarm: agent 2 died \(killed by SIGKILL\); shutting everything down")
+    assert not [p for p in s.pids() if alive(p)]
+
+
+@needs_mnist
+def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm, tmp_path):
+    import msgpack
+    import zenoh
+
+    from bus import keys, wire
+    from bus.session import BusConfig, close_session, open_session
+
+    pred_csv = tmp_path / "pred.csv"
+    count, n = 640, 3
+    s = swarm("--eval", str(checkpoint), "--agents", str(n), "--graph", "directed-ring", "--test-subset", str(count),
+              "--predictions", str(pred_csv), "--run", "flood")
+    hub = s.wait_line(r"hub (tcp/\S+)")[1].group(1)
+    session = open_session(BusConfig(hub=hub))
+    stop = threading.Event()
+    sent = {"n": 0}
+    rng = random.Random(0)
+    valid_msg = wire.encode("msg", "flood", 0, batch=0, step=0, message=torch.zeros(3, 12))
+
+    def payloads(key: str):
+        sender = keys.sender_of(key)
+        yield bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64)))  # garbage
+        yield valid_msg[: rng.randint(1, len(valid_msg) - 1)]  # truncated
+        yield msgpack.packb({"kind": "msg", "v": 99, "run": "flood", "sender": sender or 0})  # wrong version
+        yield msgpack.packb({"kind": "control", "v": 1, "run": "flood", "sender": 0, "batch": 0, "command": "stop"})  # missing field
+        if sender is not None:  # a well-formed message on another agent's key; one of the wrong shape on its own
+            yield wire.encode("msg", "flood", (sender + 1) % n, batch=0, step=0, message=torch.zeros(64, 12))
+            for b in range(12):
+                yield wire.encode("msg", "flood", sender, batch=b, step=0, message=torch.zeros(5, 3))
+        yield wire.encode("control", "other-run", 0, batch=0, command="stop", reason="")  # another run's stop
+
+    def flood():
+        pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in keys.all_data_keys("flood", n)]
+        while not stop.is_set():
+            for pub in pubs:
+                for p in payloads(str(pub.key_expr)):
+                    pub.put(p)
+                    sent["n"] += 1
+            time.sleep(0.02)
+
+    s.wait_line(r"\[agent 0\] agent 0 of 3 up")
+    th = threading.Thread(target=flood, daemon=True)
+    th.start()
+    try:
+        rc = s.finish(timeout=120)
+    finally:
+        stop.set()
+        th.join(5)
+        close_session(session)
+    assert rc == 0, s.text()
+    assert sent["n"] > 1000
+    _, predicted = read_predictions(pred_csv)
+    ev, *_ = vectorized(checkpoint, test_set, "directed-ring", n, count)
+    assert predicted == ev.predicted.tolist()
+    text = s.text()
+    for who in ("world", "learner", "agent 0", "agent 1", "agent 2"):
+        assert re.search(rf"\[{who}\] {who}: dropped ", text), f"{who} logged no drop counts"
+    assert "Traceback" not in text
+
+
+@needs_mnist
+def test_learner_restart_resumes_from_its_checkpoint_with_rising_versions(swarm, tmp_path):
+    out = tmp_path / "run"
+    s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "2048", "--test-subset", "64",
+              "--epochs-walk", "1", "--epochs-policy", "0", "--rollouts", "2", "--out", str(out), "--restarts", "1",
+              "--checkpoint-every", "3")
+    _, m = s.wait_line(r"train epoch 1 \(stage 1\): \d+/2048 images, weights version (\d+)", timeout=90)
+    before = int(m.group(1))
+    killed = _sigkill_mid_episode(s, "learner")
+    s.wait_line(r"\[world\] learner died", after=killed - 0.05)
+    _, m = s.wait_line(r"resumed from \S+last\.pt \(version (\d+) saved, now (\d+)\)")
+    saved, now = int(m.group(1)), int(m.group(2))
+    assert now == saved + 3 and now > before
+    s.wait_line(r"\[world\] the learner resumed at weights version")
+    assert s.finish(timeout=150) == 0, s.text()
+    versions = [int(v) for v in re.findall(r"weights version (\d+), train accuracy", s.text())]
+    assert versions == sorted(versions) and len(set(versions)) == len(versions)
+    from learner.checkpoint import load
+
+    assert load(out / "last.pt")["weights_version"] > now

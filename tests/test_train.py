@@ -1,0 +1,141 @@
+"""learner/train.py: what each stage trains, exact resume, and one short real MNIST training."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from agents.net import DECISION_MODULES, PERCEPTION_MODULES
+from learner import checkpoint
+from learner.config import TrainConfig
+from learner.evaluate import evaluate
+from learner.train import make_optimizer, prepare, stage_of, train, train_epoch
+
+TIMING = {"train_seconds", "images_per_s"}
+
+
+def _snapshot(net, modules):
+    return {f"{m}.{k}": v.detach().clone() for m in modules for k, v in getattr(net, m).state_dict().items()}
+
+
+def _changed(before, net):
+    now = {k: v for k, v in net.state_dict().items() if k in before}
+    return {k for k in before if not torch.equal(before[k], now[k])}
+
+
+def _tiny(**kw):
+    base = dict(agents=2, window=4, horizon=4, rollouts=2, batch_size=16, hidden=16, message=4, conv1=4, conv2=4,
+                epochs_walk=1, epochs_policy=2, eval_batch=64, progress=False, layout="inner-random")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_stage_of():
+    cfg = _tiny(epochs_walk=2, epochs_policy=3)
+    assert [stage_of(cfg, e) for e in range(cfg.epochs)] == [1, 1, 2, 2, 2]
+
+
+def test_stage_two_changes_only_the_decision_lstm_and_policy(make_images, tmp_path):
+    cfg = _tiny(out=str(tmp_path))
+    run = prepare(cfg, make_images(40, seed=1), make_images(8, seed=2))
+    opt = make_optimizer(run.net, 2, cfg)
+    for name in PERCEPTION_MODULES + DECISION_MODULES:
+        wanted = name in DECISION_MODULES
+        assert all(p.requires_grad == wanted for p in getattr(run.net, name).parameters()), name
+    frozen = _snapshot(run.net, PERCEPTION_MODULES)
+    trained = _snapshot(run.net, DECISION_MODULES)
+    for epoch in (1, 2):
+        assert stage_of(cfg, epoch) == 2
+        row = train_epoch(run, opt, epoch, progress=False)
+        assert row["train_loss"] == row["train_loss"]  # not nan
+    assert not _changed(frozen, run.net), "stage 2 moved perception/communication/prediction"
+    assert _changed(trained, run.net) == set(trained), "stage 2 left some decision parameter untouched"
+
+
+def test_stage_one_leaves_the_decision_modules_alone(make_images, tmp_path):
+    cfg = _tiny(out=str(tmp_path))
+    run = prepare(cfg, make_images(40, seed=1), make_images(8, seed=2))
+    opt = make_optimizer(run.net, 1, cfg)
+    decision = _snapshot(run.net, DECISION_MODULES)
+    perception = _snapshot(run.net, PERCEPTION_MODULES)
+    train_epoch(run, opt, 0, progress=False)
+    assert not _changed(decision, run.net)
+    assert _changed(perception, run.net) == set(perception)
+
+
+# ---------------------------------------------------------------------------------------------- resume
+
+
+def _rows(out):
+    return [json.loads(line) for line in (Path(out) / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+def _resume_cfg(out, walk, policy):
+    return TrainConfig(agents=2, window=4, horizon=5, rollouts=2, batch_size=64, hidden=16, message=4, conv1=4, conv2=4,
+                       train_subset=256, test_subset=200, epochs_walk=walk, epochs_policy=policy, progress=False, out=str(out))
+
+
+def test_resume_continues_exactly_like_an_uninterrupted_run(mnist_train, mnist_test, tmp_path):
+    """Straight: 2 walk + 2 policy epochs. Interrupted after epochs 1, 2 and 3, so the resumes restore a
+    stage-1 optimizer, cross the stage boundary, and restore a stage-2 optimizer."""
+    straight, pieces = tmp_path / "straight", tmp_path / "pieces"
+    cfg = _resume_cfg(straight, 2, 2)
+    train(cfg, run=prepare(cfg, mnist_train, mnist_test))
+    for walk, policy, resume in ((1, 0, False), (2, 0, True), (2, 1, True), (2, 2, True)):
+        cfg = _resume_cfg(pieces, walk, policy)
+        path = train(cfg, resume=resume, run=prepare(cfg, mnist_train, mnist_test))
+        assert path == pieces / "last.pt"
+        assert [r["epoch"] for r in _rows(pieces)] == list(range(1, walk + policy + 1))
+
+    a = torch.load(straight / "last.pt", map_location="cpu", weights_only=True)
+    b = torch.load(pieces / "last.pt", map_location="cpu", weights_only=True)
+    assert a["epoch"] == b["epoch"] == 4 and a["stage"] == b["stage"] == 2
+    assert a["model"].keys() == b["model"].keys()
+    differ = [k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])]
+    assert not differ, f"resumed weights differ: {differ}"
+    for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+    rows_a, rows_b = _rows(straight), _rows(pieces)
+    assert [r["stage"] for r in rows_a] == [1, 1, 2, 2]
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in TIMING} for r in rows]  # noqa: E731
+    assert strip(rows_a) == strip(rows_b)
+    # stage 1 really trained and was evaluated with every policy
+    assert {"test_greedy", "test_sample", "test_uniform", "train_loss"} <= set(rows_a[0])
+
+    for out in (straight, pieces):
+        files = sorted(p.name for p in out.glob("*.pt"))
+        assert files == ["epoch001.pt", "epoch002.pt", "epoch003.pt", "epoch004.pt", "last.pt"]
+        for name in files:
+            data = torch.load(out / name, map_location="cpu", weights_only=True)
+            assert data["format"] == checkpoint.FORMAT and data["epoch"] == (int(name[5:8]) if name != "last.pt" else 4)
+        assert (out / "accuracy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    net, data = checkpoint.load_model(pieces / "last.pt")
+    assert not net.training and all(torch.equal(v, a["model"][k]) for k, v in net.state_dict().items())
+
+
+def test_resume_without_a_checkpoint_is_a_checkpoint_error(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match="no such checkpoint"):
+        train(_resume_cfg(tmp_path / "empty", 1, 0), resume=True)
+
+
+# ---------------------------------------------------------------------------------------------- learning
+
+
+def test_short_mnist_training_beats_chance_by_far(mnist_train, mnist_test, tmp_path):
+    """Stage 1 only (random walks), N=2, f=4, T=7, on 3000 training images: > 50% test accuracy."""
+    cfg = TrainConfig(agents=2, window=4, horizon=7, rollouts=2, batch_size=32, lr=3e-3, reward="ce",
+                      train_subset=3000, test_subset=1000, epochs_walk=8, epochs_policy=0, progress=False, out=str(tmp_path))
+    start = time.perf_counter()
+    run = prepare(cfg, mnist_train, mnist_test)
+    opt = make_optimizer(run.net, 1, cfg)
+    for epoch in range(cfg.epochs):
+        train_epoch(run, opt, epoch, progress=False)
+    ev = evaluate(run.net, run.test_set.images, run.test_set.labels, run.mix, cfg.world_config(), cfg.agents, "uniform")
+    seconds = time.perf_counter() - start
+    print(f"short MNIST training: {cfg.epochs} epochs in {seconds:.1f} s, random-walk test accuracy {100 * ev.accuracy:.1f}%")
+    assert len(run.test_set) == 1000 and len(run.train_set) == 3000
+    assert ev.accuracy > 0.5
