@@ -68,7 +68,7 @@ def _load_for_eval(args):
     net, ckpt = load_model(args.checkpoint)
     cfg = TrainConfig.from_dict(ckpt["config"])
     data_dir = args.data_dir or cfg.data_dir or None
-    test = load_dataset(cfg.dataset, False, data_dir, download=True).subset(args.test_subset)
+    test = load_dataset(cfg.dataset, False, data_dir, download=args.download).subset(args.test_subset)
     graph = load_graph(args.graph or cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
     return net, cfg, test, graph.mix_matrix()
 
@@ -124,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("checkpoint", help="a checkpoint written by maic train")
         q.add_argument("--data-dir", default="", help="dataset folder (default: the checkpoint's, $MAIC_DATA_DIR, ~/.cache/maic/data)")
         q.add_argument("--test-subset", type=int, default=0, help="first K test images only (0 = all)")
+        q.add_argument("--download", action=argparse.BooleanOptionalAction, default=True,
+                       help="download the dataset when it is missing (default: true)")
         q.add_argument("--graph", default="", help="override the checkpoint's communication graph")
         q.add_argument("--seed", type=int, default=0, help="seed of random initial poses and sampled actions")
 

@@ -76,7 +76,8 @@ def epoch_generator(cfg: TrainConfig, epoch: int, device: str = "cpu") -> torch.
 def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True) -> dict[str, float]:
     cfg, net = run.cfg, run.net
     stage = stage_of(cfg, epoch)
-    gen = epoch_generator(cfg, epoch, cfg.device)
+    gen = epoch_generator(cfg, epoch, cfg.device)  # actions, on the model's device
+    pose_gen = epoch_generator(cfg, epoch)  # initial poses are drawn on the CPU
     wcfg = cfg.world_config()
     images, labels = run.train_set.images, run.train_set.labels
     _, _, H, W = images.shape
@@ -90,7 +91,7 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
         idx = order[first : first + cfg.batch_size]
         imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
         B, R = len(idx), cfg.rollouts_in(stage)
-        p0 = world.initial_poses(wcfg.layout, B * R, cfg.agents, H, W, cfg.window, gen)
+        p0 = world.initial_poses(wcfg.layout, B * R, cfg.agents, H, W, cfg.window, pose_gen)
         out = rollout(net, imgs, p0.view(B, R, cfg.agents, 2).to(cfg.device), run.mix, wcfg, policy,
                       generator=gen, communicate=cfg.communicate)
         r = reward(out.q_bar, labs, cfg.reward)

@@ -222,3 +222,17 @@ def test_cli(tmp_path, capsys, monkeypatch):
     assert main(["experiment", "messages", "--budget", "smoke", "--out", str(tmp_path / "m")]) == 0
     assert capsys.readouterr().out.strip() == str(tmp_path / "m" / "results.md")
     assert (tmp_path / "m" / "messages_tsne.png").is_file()
+
+
+@needs_mnist
+def test_the_cnn_resumes_exactly(data, tmp_path):
+    from learner.experiments import cnn
+
+    train, test = data
+    cfg = common.cell_config(common.Smoke(), 10, agents=2, window=2, horizon=4)
+    whole = cnn.fit(train, test, common.recommended(**{**cfg.to_dict(), "out": str(tmp_path / "whole")}), epochs=2)
+    parts = common.recommended(**{**cfg.to_dict(), "out": str(tmp_path / "parts")})
+    cnn.fit(train, test, parts, epochs=1)  # interrupted after one epoch
+    resumed = cnn.fit(train, test, parts, epochs=2)
+    assert resumed["epochs"] == 2 and resumed["accuracy"] == whole["accuracy"]
+    assert 0.0 < resumed["test_seen_fraction"] < 0.1  # 2 agents × 4 windows of 2×2 pixels: at most 32 of 784

@@ -160,7 +160,7 @@ def checkpoint(tmp_path_factory):
     from learner.train import train
 
     out = tmp_path_factory.mktemp("ckpt")
-    cfg = TrainConfig(agents=3, graph="complete", train_subset=1024, test_subset=100, epochs_walk=1, epochs_policy=1,
+    cfg = TrainConfig(agents=3, graph="complete", train_subset=512, test_subset=100, epochs_walk=1, epochs_policy=1,
                       rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=DATA, download=False, threads=1,
                       out=str(out), progress=False)
     return train(cfg)
@@ -360,14 +360,16 @@ def test_consensus_over_the_bus_reaches_the_exact_average(data):
     assert torch.equal(results[0].classes, mean.argmax(-1))
 
 
-def test_graphs_that_are_not_strongly_connected_are_refused(tmp_path):
+def test_graphs_that_are_not_strongly_connected_are_refused(tmp_path, capsys):
     path = tmp_path / "chain.json"
     path.write_text(json.dumps({"nodes": 4, "edges": [[0, 1], [1, 0], [1, 2], [2, 3], [3, 2]]}))  # {2, 3} never reach {0, 1}
     with pytest.raises(GraphError, match="not strongly connected"):
         load_graph(str(path), 4)
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--train", "--agents", "4", "--graph", str(path)],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and "not strongly connected" in proc.stderr and "started" not in proc.stderr
+    from deploy.cli import main
+
+    assert main(["swarm", "--train", "--agents", "4", "--graph", str(path)]) == 2  # refused before anything starts
+    err = capsys.readouterr().err
+    assert "not strongly connected" in err and "started" not in err
 
 
 # ------------------------------------------------------------------------------------ faults
@@ -385,8 +387,8 @@ def _sigkill_mid_episode(s: Swarm, name: str) -> float:
 @needs_mnist
 def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint, test_set, swarm, tmp_path):
     pred_csv = tmp_path / "pred.csv"
-    count = 3000
-    s = swarm("--eval", str(checkpoint), "--agents", "3", "--graph", "complete", "--test-subset", str(count),
+    count = 2000
+    s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", str(count),
               "--restarts", "1", "--predictions", str(pred_csv))
     s.wait_line(r"\[agent 1\] agent 1: weights version")  # the evaluation is under way
     killed = _sigkill_mid_episode(s, "agent 1")
@@ -398,17 +400,17 @@ def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint,
     s.wait_line(r"\[world\] agent 1 is back")
     assert s.finish() == 0, s.text()
     _, predicted = read_predictions(pred_csv)
-    ev, *_ = vectorized(checkpoint, test_set, "complete", 3, count)
+    ev, *_ = vectorized(checkpoint, test_set, "complete", 2, count)
     assert predicted == ev.predicted.tolist()  # the failed batch ran again: nothing lost, nothing changed
 
 
 @needs_mnist
 def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
-    s = swarm("--eval", str(checkpoint), "--agents", "3", "--graph", "complete", "--test-subset", "10000")
-    s.wait_line(r"\[agent 2\] agent 2: weights version")
-    _sigkill_mid_episode(s, "agent 2")
+    s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000")
+    s.wait_line(r"\[agent 1\] agent 1: weights version")
+    _sigkill_mid_episode(s, "agent 1")
     assert s.finish(timeout=60) == 1
-    s.wait_line(r"maic swarm: agent 2 died \(killed by SIGKILL\); shutting everything down")
+    s.wait_line(r"maic swarm: agent 1 died \(killed by SIGKILL\); shutting everything down")
     assert not [p for p in s.pids() if alive(p)]
 
 

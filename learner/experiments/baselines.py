@@ -101,7 +101,7 @@ def masked_examples(ctx: Context, count: int = 8):
         axes[0, k].set_title(f"label {test.labels[k].item()}", fontsize=7)
         axes[1, k].set_xlabel(f"seen {100 * seen[k].float().mean():.1f}%", fontsize=7)
         for ax, img in ((axes[0, k], images[k]), (axes[1, k], shown[k])):
-            ax.imshow(img[0], cmap="gray", vmin=0, vmax=1)
+            ax.imshow(img[0].numpy(), cmap="gray", vmin=0, vmax=1)
             ax.set_xticks([])
             ax.set_yticks([])
     fig.suptitle("test images and what 2 agents' random walks (f=2, T=4) uncover: the centralized CNN's input", fontsize=8)

@@ -88,7 +88,8 @@ def fit(train_set, test_set, cfg: TrainConfig, epochs: int) -> dict[str, Any]:
                "test_accuracy": accuracy(net, test_images, test_set.labels, cfg.device, cfg.eval_batch),
                "seen_fraction": seen.float().mean().item()}
         metrics.append(log, row)
-        checkpoint.save(last, {"model": net.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1, "metrics": row})
+        checkpoint.save(last, {"config": cfg.to_dict(), "model": net.state_dict(), "optimizer": opt.state_dict(),
+                               "epoch": epoch + 1, "metrics": row})
     rows = metrics.read(log)
     return {"accuracy": rows[-1]["test_accuracy"] if rows else None, "epochs": len(rows),
             "train_seconds": sum(r["train_seconds"] for r in rows), "test_seen_fraction": test_seen.float().mean().item()}

@@ -86,8 +86,8 @@ def report(ctx: Context, results: dict[str, dict]) -> Report:
     plt = figures.pyplot()
     fig, axes = plt.subplots(1, len(TIMES), figsize=(5.2 * len(TIMES), 4.6), dpi=110, squeeze=False, layout="constrained")
     for ax, t in zip(axes[0], TIMES):
-        xy = torch.tensor(saved[f"t{t}"])
-        scatter = ax.scatter(xy[:, 0], xy[:, 1], c=labels, cmap="tab10", vmin=-0.5, vmax=9.5, s=7)
+        xy = torch.tensor(saved[f"t{t}"]).numpy()
+        scatter = ax.scatter(xy[:, 0], xy[:, 1], c=labels.numpy(), cmap="tab10", vmin=-0.5, vmax=9.5, s=7)
         ax.set_title(f"messages at t={t} (5-NN label accuracy {100 * r[f'knn_t{t}']:.1f}%)", fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])

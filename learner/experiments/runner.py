@@ -135,10 +135,7 @@ def summary(result: dict[str, Any]) -> str:
 
 def train_agents(ctx: Context, cell: Cell, cfg: TrainConfig) -> dict[str, Any]:
     folder = Path(cfg.out)
-    last = folder / "last.pt"
-    resume = last.exists()
-    if resume:
-        check_identity(checkpoint.load(last)["config"], cfg, last)
+    resume = (folder / "last.pt").exists()
 
     def report(row: dict[str, Any]) -> None:
         accs = ", ".join(f"{k[5:]} {100 * v:.2f}%" for k, v in row.items() if k.startswith("test_"))
@@ -165,6 +162,10 @@ def run_cell(ctx: Context, cell: Cell, index: int, total: int) -> dict[str, Any]
         ctx.log(f"{where}: done before ({summary(result)})")
         return result
     folder.mkdir(parents=True, exist_ok=True)
+    last = folder / "last.pt"
+    if last.exists():  # an interrupted cell: it resumes, so it must be the same run
+        check_identity(checkpoint.load(last)["config"], cfg, last)
+        ctx.log(f"{where}: resuming from {last}")
     ctx.log(f"{where}: training (estimate {cost.minutes(cell.seconds())})")
     start = time.perf_counter()
     result = cell.fit(ctx, cfg) if cell.fit else train_agents(ctx, cell, cfg)
