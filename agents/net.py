@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from agents.config import ModelConfig
@@ -25,27 +26,62 @@ PERCEPTION_MODULES = ("features", "pose", "decoder", "belief", "message", "predi
 class GatedCell(nn.Module):
     """An LSTM cell on u = [b, d̄, λ] whose input weights are stored split by what they act on.
 
-    Exactly nn.LSTMCell (gate order i, f, g, o; W_ih·u + W_hh·h + bias) with W_ih's columns for
-    [b, λ] kept in `percept_weight` and those for d̄ beside W_hh in `recurrent_weight` (acting on
-    [d̄, h]). The split lets a driver that knows the poses in advance project [b, λ] for all T
-    steps in one matmul, leaving one small matmul per step; tests check it against nn.LSTMCell.
+    Exactly nn.LSTMCell (W_ih·u + W_hh·h + bias) with W_ih's columns for [b, λ] kept in
+    `percept_weight` and those for d̄ beside W_hh in `recurrent_weight` (acting on [d̄, h]), and
+    the gate rows ordered (i, f, o, g) so that one sigmoid covers three gates. The split lets a
+    driver that knows the poses in advance project [b, λ] for all T steps in one matmul, leaving
+    one small matmul per step; tests check it against nn.LSTMCell.
     """
 
     def __init__(self, hidden: int):
         super().__init__()
-        ref = nn.LSTMCell(3 * hidden, hidden)  # borrow PyTorch's initialisation
         n = hidden
-        w = ref.weight_ih.detach()
-        self.percept_weight = nn.Parameter(torch.cat([w[:, :n], w[:, 2 * n :]], dim=1).clone())
-        self.recurrent_weight = nn.Parameter(torch.cat([w[:, n : 2 * n], ref.weight_hh.detach()], dim=1).clone())
-        self.bias = nn.Parameter((ref.bias_ih + ref.bias_hh).detach().clone())
+        self.percept_weight = nn.Parameter(torch.empty(4 * n, 2 * n))
+        self.recurrent_weight = nn.Parameter(torch.empty(4 * n, 2 * n))
+        self.bias = nn.Parameter(torch.empty(4 * n))
+        self.load_lstm_cell(nn.LSTMCell(3 * n, n))  # PyTorch's initialisation
+
+    @torch.no_grad()
+    def load_lstm_cell(self, ref: nn.LSTMCell) -> None:
+        """Take the weights of an nn.LSTMCell(3n, n) (gate order i, f, g, o; input [b, d̄, λ])."""
+        n = ref.hidden_size
+        order = torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])
+        w = ref.weight_ih[order]
+        self.percept_weight.copy_(torch.cat([w[:, :n], w[:, 2 * n :]], dim=1))
+        self.recurrent_weight.copy_(torch.cat([w[:, n : 2 * n], ref.weight_hh[order]], dim=1))
+        self.bias.copy_((ref.bias_ih + ref.bias_hh)[order])
 
     def forward(self, pre: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
         """One update given pre = percept_weight·[b, λ] + bias (rows, 4n)."""
+        n = h.shape[1]
         gates = torch.addmm(pre, torch.cat([dbar, h], dim=1), self.recurrent_weight.t())
-        i, f, g, o = gates.chunk(4, dim=1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        return torch.sigmoid(o) * torch.tanh(c), c
+        ifo = torch.sigmoid(gates[:, : 3 * n])
+        c = ifo[:, n : 2 * n] * c + ifo[:, :n] * torch.tanh(gates[:, 3 * n :])
+        return ifo[:, 2 * n :] * torch.tanh(c), c
+
+
+class WindowConv2d(nn.Conv2d):
+    """nn.Conv2d (same parameters, same result) that runs as one matmul on small windows.
+
+    A convolution of a fixed-size input is a linear map; on an f×f window with f ≤ 4 its dense
+    matrix (built each call by convolving the identity basis, which autograd differentiates) is
+    faster than mkldnn's convolution, whose backward pass costs ~1.5 ms per call here on a few
+    thousand 4×4 windows. Larger inputs use the ordinary convolution.
+    """
+
+    dense_limit = 256  # C·H·W up to which the dense matrix is used
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        rows, channels, height, width = x.shape
+        size = channels * height * width
+        if size > self.dense_limit:
+            return super().forward(x)
+        basis = torch.eye(size, dtype=x.dtype, device=x.device).view(size, channels, height, width)
+        matrix = F.conv2d(basis, self.weight, None, self.stride, self.padding)  # (size, O, H', W')
+        out_h, out_w = matrix.shape[2:]
+        bias = self.bias.repeat_interleave(out_h * out_w)
+        out = torch.addmm(bias, x.reshape(rows, size), matrix.reshape(size, -1))
+        return out.view(rows, self.out_channels, out_h, out_w)
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -58,9 +94,9 @@ class AgentNet(nn.Module):
         self.cfg = cfg
         n, f = cfg.hidden, cfg.window
         self.features = nn.Sequential(
-            nn.Conv2d(cfg.channels, cfg.conv1, 3, padding=1),
+            WindowConv2d(cfg.channels, cfg.conv1, 3, padding=1),
             nn.ReLU(),
-            nn.Conv2d(cfg.conv1, cfg.conv2, 3, padding=1),
+            WindowConv2d(cfg.conv1, cfg.conv2, 3, padding=1),
             nn.ReLU(),
             nn.Flatten(),
             nn.Linear(cfg.conv2 * f * f, n),

@@ -339,6 +339,7 @@ class AgentNode:
         policy = ep["policy"]
         decide = policy != "uniform"
         communicate = ep["communicate"]
+        record = ep["mode"] == "train"  # log p only matters to the learner
         gen = torch.Generator().manual_seed(sample_seed(ep["seed"], b, self.i))
         image_index = torch.arange(B).repeat_interleave(R)
         pose = poses0[:, :, self.i].reshape(G, 2)
@@ -364,7 +365,8 @@ class AgentNode:
                     a = torch.multinomial(logp_all.exp(), 1, generator=gen).squeeze(1)
                 else:
                     a = logp_all.argmax(dim=1)
-                log_prob = log_prob + logp_all.gather(1, a[:, None]).squeeze(1)
+                if record:
+                    log_prob = log_prob + logp_all.gather(1, a[:, None]).squeeze(1)
             else:
                 a = uniform[t]
             taken.append(a)
@@ -382,8 +384,8 @@ class AgentNode:
         """The in-neighbours' step-t messages stacked in in_neighbours order: (G, K, n_m)."""
         want = [("msg", b, t, j) for j in self.ins]
 
-        def fits(m: torch.Tensor) -> bool:
-            return tuple(m.shape) == (rows, n_m) and bool(torch.isfinite(m).all())
+        def fits(m: torch.Tensor) -> bool:  # values were checked on arrival; rows only if it came before the batch
+            return tuple(m.shape) == (rows, n_m)
 
         def ready(items):
             self._interrupt(items, b)
@@ -392,8 +394,8 @@ class AgentNode:
                     good = next((m for m in items[k] if fits(m)), None)
                     for m in items[k]:
                         if m is not good:
-                            self.drops.drop("msg", f"agent {k[3]} batch {b} step {t}: shape {tuple(m.shape)} or "
-                                                   f"non-finite values (expected finite {(rows, n_m)})")
+                            self.drops.drop("msg", f"agent {k[3]} batch {b} step {t}: shape {tuple(m.shape)}, "
+                                                   f"expected {(rows, n_m)}")
                     if good is None:
                         del items[k]
                     else:
@@ -434,9 +436,7 @@ class AgentNode:
             self._interrupt(items, b)
             for j in node.missing():
                 for p in items.pop(("cons", b, j, k), ()):
-                    ok = all(tuple(p[f].shape) == shape for f in ("sigma_y", "max", "min")) and p["sigma_z"].dim() == 0
-                    ok = ok and all(bool(torch.isfinite(p[f]).all()) for f in ("sigma_y", "sigma_z", "max", "min"))
-                    if not ok:
+                    if tuple(p["sigma_y"].shape) != shape:  # values and the other shapes were checked on arrival
                         self.drops.drop("consensus", f"agent {j} batch {b} round {k}: shapes or values do not fit {shape}")
                         continue
                     node.receive(j, {f: p[f].double() if isinstance(p[f], torch.Tensor) else p[f] for f in

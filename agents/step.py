@@ -30,7 +30,7 @@ class AgentState(NamedTuple):
 
 class StepOut(NamedTuple):
     state: AgentState
-    message: torch.Tensor  # (rows, n_m): the message this agent sends at the next step
+    message: torch.Tensor | None  # (rows, n_m): the message this agent sends at the next step
     logits: torch.Tensor | None  # (rows, actions), None when the decision cell was skipped
 
 
@@ -63,8 +63,10 @@ def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool 
 def mix_messages(net: AgentNet, inbox: torch.Tensor, mix: torch.Tensor) -> torch.Tensor:
     """d̄ for every (group, local agent) row: decode each inbox message, average over in-neighbours."""
     decoded = net.decoder(inbox)  # (G, K, n)
-    mixed = torch.matmul(mix, decoded)  # (G, L, n)
-    return mixed.reshape(-1, mixed.shape[-1])
+    G, K, n = decoded.shape
+    # one (L, K) @ (K, G·n) matmul: a broadcast (L, K) @ (G, K, n) runs G tiny bmm's, 2x slower
+    mixed = mix @ decoded.permute(1, 0, 2).reshape(K, G * n)  # (L, G·n)
+    return mixed.view(-1, G, n).permute(1, 0, 2).reshape(-1, n)
 
 
 def step(
@@ -74,8 +76,10 @@ def step(
     inbox: torch.Tensor,
     mix: torch.Tensor,
     decide: bool = True,
+    send: bool = True,
 ) -> StepOut:
-    """Advance every row by one step. `decide=False` skips the decision cell (random walks)."""
+    """Advance every row by one step. `decide=False` skips the decision cell (random walks);
+    `send=False` skips the message (the last step's message has no reader) and returns None."""
     four_n = 4 * net.cfg.hidden
     dbar = mix_messages(net, inbox, mix)
     h, c = net.belief(percept[:, :four_n], dbar, state.h, state.c)
@@ -84,7 +88,7 @@ def step(
         logits = net.policy(hd)
     else:
         hd, cd, logits = state.hd, state.cd, None
-    return StepOut(AgentState(h, c, hd, cd), net.message(h), logits)
+    return StepOut(AgentState(h, c, hd, cd), net.message(h) if send else None, logits)
 
 
 def predict(net: AgentNet, state: AgentState) -> torch.Tensor:

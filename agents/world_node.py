@@ -120,6 +120,7 @@ class WorldNode:
         self.version = -1
         self.stats = Stats()
         self._deaths: dict[tuple[str, int], int] = {}
+        self._stopping = False  # after stop, processes leaving is the plan, not news
 
     # ------------------------------------------------------------------------------- the bus
 
@@ -181,7 +182,8 @@ class WorldNode:
         else:
             self._deaths[who] = self._deaths.get(who, 0) + 1
             self.box.pop(("alive",) + who)
-            log.warning("%s died: its liveliness token %s is gone", name, keys.alive(self.run, *who))
+            if not self._stopping:
+                log.warning("%s died: its liveliness token %s is gone", name, keys.alive(self.run, *who))
             self.box.notify()
 
     def publish(self, kind: str, **fields: Any) -> None:
@@ -189,6 +191,7 @@ class WorldNode:
 
     def stop(self, reason: str = "done") -> None:
         """Tell every process the run is over."""
+        self._stopping = True
         self.publish("control", batch=-1, command="stop", reason=reason)
 
     # --------------------------------------------------------------------------- membership

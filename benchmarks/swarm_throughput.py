@@ -105,10 +105,13 @@ def pingpong_child(role: str, hub: str, size: int, count: int) -> None:
     try:
         sub = s.declare_subscriber(f"pp/{me}", lambda smp: inbox.put(smp.payload.to_bytes()))
         pub = s.declare_publisher(f"pp/{other}", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-        s.liveliness().declare_token(f"pp/alive/{me}")
+        token = s.liveliness().declare_token(f"pp/alive/{me}")  # kept: a dropped token is undeclared
         seen = []
-        s.liveliness().declare_subscriber(f"pp/alive/{other}", lambda smp: seen.append(1), history=True)
+        watch = s.liveliness().declare_subscriber(f"pp/alive/{other}", lambda smp: seen.append(1), history=True)
+        deadline = time.monotonic() + 30
         while not seen:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"ping-pong {role}: the other side never showed up")
             time.sleep(0.01)
         time.sleep(0.2)
         payload = wire.encode("msg", "pp", 0, batch=0, step=0, message=torch.zeros(size, 12))
@@ -129,7 +132,7 @@ def pingpong_child(role: str, hub: str, size: int, count: int) -> None:
                     break
                 wire.decode("msg", raw)
                 pub.put(raw)
-        del sub
+        del sub, token, watch
     finally:
         close_session(s)
         sys.stdout.flush()
@@ -144,8 +147,13 @@ def pingpong(size: int, count: int = 2000) -> dict:
     try:
         me = [sys.executable, __file__, "--pingpong-child"]
         b = subprocess.Popen(me + ["b", hub, str(size), str(count)], cwd=ROOT)
-        a = subprocess.run(me + ["a", hub, str(size), str(count)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-        b.wait(60)
+        try:
+            a = subprocess.run(me + ["a", hub, str(size), str(count)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+            b.wait(60)
+        finally:
+            if b.poll() is None:
+                b.kill()
+                b.wait()
         return json.loads(a.stdout.strip().splitlines()[-1])
     finally:
         close_session(session)

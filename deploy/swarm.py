@@ -179,15 +179,21 @@ def launch(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, gr
            predictions: str = "", summary: str = "", resume: bool = False, threads: int = 1) -> int:
     """Host the hub, run the swarm, return its exit code."""
     install()
-    if swarm.hub == "auto" and not swarm.zenoh_config:
-        swarm.hub = f"tcp/127.0.0.1:{free_port()}"
-    session = open_session(swarm.bus(serve_hub=not swarm.zenoh_config))
+    session = None
+    if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
+        where = f"zenoh config {swarm.zenoh_config}"
+    else:
+        if swarm.hub == "auto":
+            swarm.hub = f"tcp/127.0.0.1:{free_port()}"
+        session = open_session(swarm.bus(serve_hub=True))
+        where = f"hub {swarm.hub}"
     try:
-        token = session.liveliness().declare_token(keys.alive(swarm.run, "supervisor", 0))
-        log.info("maic swarm: %s, %d agents on graph %s, run %r, hub %s", mode, agents, graph, swarm.run, swarm.hub)
+        token = session.liveliness().declare_token(keys.alive(swarm.run, "supervisor", 0)) if session else None
+        log.info("maic swarm: %s, %d agents on graph %s, run %r, %s", mode, agents, graph, swarm.run, where)
         children = plan(mode, train_argv, swarm, agents, graph, checkpoint, predictions, summary, resume, threads)
         rc = supervise(children, swarm)
-        token.undeclare()
+        if token is not None:
+            token.undeclare()
         if rc == 0:
             log.info("maic swarm: done")
         return rc

@@ -58,7 +58,25 @@ def perceive_rows(
     d_pose = torch.stack([d_flat // W, d_flat % W], dim=1)
     obs = world.observe(images, d_image, d_pose, window)
     percept = agent_step.perceive(net, obs, world.normalise_pose(d_pose, H, W, window), decide)
-    return percept[inverse]
+    return percept.index_select(0, inverse)  # backward is one index_add, not index_put
+
+
+def _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide, send) -> agent_step.StepOut:
+    """Step 0 of rollouts that start from the same poses: identical for all R rollouts of an image
+    (same window, zero state, zero inbox), so it is computed once per image and expanded; the
+    expansion's backward sums the R rollouts' gradients, as the R separate copies would."""
+
+    def first(x: torch.Tensor) -> torch.Tensor:
+        return x.view(B, R, N, *x.shape[1:])[:, 0].reshape(B * N, *x.shape[1:])
+
+    def expand(x: torch.Tensor | None) -> torch.Tensor | None:
+        if x is None:
+            return None
+        return x.view(B, 1, N, *x.shape[1:]).expand(B, R, N, *x.shape[1:]).reshape(B * R * N, *x.shape[1:])
+
+    small = agent_step.step(net, agent_step.AgentState(*map(first, state)), first(percept), inbox[::R], mix,
+                            decide=decide, send=send)
+    return agent_step.StepOut(agent_step.AgentState(*map(expand, small.state)), expand(small.message), expand(small.logits))
 
 
 def rollout(
@@ -95,7 +113,7 @@ def rollout(
             raise ValueError(f"replay needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")
         all_poses = trajectory_poses(pose, actions.reshape(T - 1, rows), cfg, H, W)  # (T, rows, 2)
         percepts = perceive_rows(net, images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f, decide)
-        percepts = percepts.view(T, rows, -1)
+        percepts = percepts.view(T, rows, -1).unbind(0)  # one backward stack, not T zero-filled selects
 
     state = agent_step.initial_state(rows, hidden, device)
     inbox = agent_step.zero_inbox(G, N, n_m, device)
@@ -106,13 +124,18 @@ def rollout(
             percept = percepts[t]
         else:
             percept = perceive_rows(net, images, image_index, pose, f, decide)
-        out = agent_step.step(net, state, percept, inbox, mix, decide=decide)
+        last = t == T - 1
+        send = (communicate and not last) or record_messages
+        if t == 0 and R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0)):
+            out = _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide and not last, send)
+        else:
+            out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=send)
         state = out.state
-        if communicate:
+        if communicate and not last:
             inbox = out.message.view(G, N, n_m)
         if record_messages:
             sent.append(out.message.detach().view(B, R, N, n_m))
-        if t == T - 1:
+        if last:
             break
         if decide:
             logp_all = torch.log_softmax(out.logits, dim=1)

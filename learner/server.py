@@ -156,7 +156,7 @@ class LearnerNode:
         import zenoh
 
         who = keys.parse_alive(str(sample.key_expr))
-        if who is None or who[0] != "agent" or sample.kind != zenoh.SampleKind.DELETE:
+        if who is None or who[0] != "agent" or sample.kind != zenoh.SampleKind.DELETE or self.box.get(("stop",)):
             return
         # the world fails the running batch (its outcome says so) and this learner drops that batch's parts then
         log.warning("learner: agent %d died (its liveliness token is gone)", who[1])

@@ -66,7 +66,8 @@ def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.O
     trained = PERCEPTION_MODULES if stage == 1 else DECISION_MODULES
     for name in PERCEPTION_MODULES + DECISION_MODULES:
         getattr(net, name).requires_grad_(name in trained)
-    return torch.optim.Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy)
+    # fused: one kernel for all parameters instead of a dozen small ops per tensor (5% of an update)
+    return torch.optim.Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy, fused=True)
 
 
 def epoch_generator(cfg: TrainConfig, epoch: int, device: str = "cpu") -> torch.Generator:

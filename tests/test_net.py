@@ -74,11 +74,7 @@ def test_gated_cell_equals_lstm_cell(n):
     torch.manual_seed(n)
     ref = torch.nn.LSTMCell(3 * n, n)
     cell = GatedCell(n)
-    w = ref.weight_ih.detach()
-    with torch.no_grad():
-        cell.percept_weight.copy_(torch.cat([w[:, :n], w[:, 2 * n :]], dim=1))  # [b | λ] columns
-        cell.recurrent_weight.copy_(torch.cat([w[:, n : 2 * n], ref.weight_hh], dim=1))  # [d̄ | h]
-        cell.bias.copy_(ref.bias_ih + ref.bias_hh)
+    cell.load_lstm_cell(ref)  # [b | λ] and [d̄ | h] columns, gates reordered (i, f, o, g)
     rows = 6
     b, dbar, lam = torch.randn(rows, n), torch.randn(rows, n), torch.randn(rows, n)
     h, c = torch.randn(rows, n), torch.randn(rows, n)
