@@ -21,8 +21,8 @@ class ModelConfig:
     message: int = 12  # n_m: message size
     classes: int = 10  # M
     actions: int = 4  # up, down, left, right
-    conv1: int = 8  # channels of the first conv layer of the feature CNN
-    conv2: int = 8  # channels of the second conv layer
+    conv1: int = 16  # channels of the first conv layer of the feature CNN
+    conv2: int = 16  # channels of the second conv layer
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -5,8 +5,9 @@ Per episode batch (docs/WIRE.md has the protocol and every payload):
      agent, the weights version, the policy; agent i takes its rows (B·R episodes, one per row);
   2. for t = 0..T−1, exactly learner/rollout.py's order: observe the window at its pose → perceive
      → step (inbox = its in-neighbours' step t−1 messages, zeros at t = 0) → publish its step-t
-     message → choose the action with log_softmax(logits) (greedy: argmax) → move → wait for its
-     in-neighbours' step-t messages, with a timeout that names the missing agent;
+     message → choose the action with log_softmax(logits) (greedy: argmax) → move; it waits for
+     the in-neighbours' step-t messages (timeout: an error naming the missing agent) after the
+     next observe and perceive, which need only the pose, so compute hides the latency;
   3. ratio consensus on q_i over the directed graph (agents/consensus.py's RatioConsensusNode):
      one payload per round carries the whole batch; every round waits for every in-neighbour;
      the class of each episode is argmax of (max + min)/2 of the max/min consensus, which every
@@ -328,7 +329,12 @@ class AgentNode:
 
     @torch.inference_mode()
     def episodes(self, ep: dict) -> dict[str, Any]:
-        """Agent i's side of B·R episodes: the order of operations of learner/rollout.py."""
+        """Agent i's side of B·R episodes: the operations of learner/rollout.py in the same order.
+
+        Per step: observe → perceive → step → publish the message → log_softmax → action → move; the
+        wait for the in-neighbours' messages comes after the next observe and perceive (which need
+        only the pose), right before the step that reads them, so that compute hides the latency.
+        """
         net, b = self.net, ep["batch"]
         images, poses0 = ep["images"], ep["poses0"]
         B, R = poses0.shape[0], poses0.shape[1]
@@ -350,9 +356,13 @@ class AgentNode:
         log_prob = torch.zeros(G)
         poses, taken = [pose], []
         waited = 0.0
+        obs = world.observe(images, image_index, pose, f)
+        percept = agent_step.perceive(net, obs, world.normalise_pose(pose, H, W, f), decide)
         for t in range(T):
-            obs = world.observe(images, image_index, pose, f)
-            percept = agent_step.perceive(net, obs, world.normalise_pose(pose, H, W, f), decide)
+            if t > 0 and communicate and K:  # the in-neighbours' step t−1 messages, the only input still missing
+                w0 = time.perf_counter()
+                inbox = self._inbox(b, t - 1, G, net.cfg.message)
+                waited += time.perf_counter() - w0
             out = agent_step.step(net, state, percept, inbox, self.mix, decide=decide)
             state = out.state
             if t == T - 1:
@@ -372,10 +382,9 @@ class AgentNode:
             taken.append(a)
             pose = world.move(pose, a, stride, H, W, f)
             poses.append(pose)
-            if communicate and K:
-                w0 = time.perf_counter()
-                inbox = self._inbox(b, t, G, net.cfg.message)
-                waited += time.perf_counter() - w0
+            # the next observation depends only on the pose: perceive it while the messages travel
+            obs = world.observe(images, image_index, pose, f)
+            percept = agent_step.perceive(net, obs, world.normalise_pose(pose, H, W, f), decide)
         q = agent_step.predict(net, state)
         actions = torch.stack(taken) if taken else torch.zeros(0, G, dtype=torch.long)
         return {"q": q, "poses": torch.stack(poses), "actions": actions, "log_prob": log_prob, "exchange_seconds": waited}

@@ -121,6 +121,7 @@ class WorldNode:
         self.stats = Stats()
         self._deaths: dict[tuple[str, int], int] = {}
         self._stopping = False  # after stop, processes leaving is the plan, not news
+        self._learner_back = 0  # status count when the learner's token last appeared
 
     # ------------------------------------------------------------------------------- the bus
 
@@ -178,6 +179,8 @@ class WorldNode:
         if sample.kind == zenoh.SampleKind.PUT:
             if self._deaths.get(who):
                 log.info("%s is back", name)
+            if who[0] == "learner":
+                self._learner_back = self.box.get(("status-seq",), 0)
             self.box.put(("alive",) + who, True)
         else:
             self._deaths[who] = self._deaths.get(who, 0) + 1
@@ -355,7 +358,7 @@ class WorldNode:
                      f"train accuracy {100 * extra['train_accuracy']:.2f}%, " if "train_accuracy" in extra else "", 100 * acc)
 
         test_row(0, 1, {})
-        pending: deque[int] = deque()
+        pending: deque[tuple[int, int]] = deque()
         for epoch in range(cfg.epochs):
             stage = stage_of(cfg, epoch)
             gen = epoch_generator(cfg, epoch)
@@ -371,8 +374,9 @@ class WorldNode:
                 labels = train_set.labels[idx]
                 spec = BatchSpec(idx, train_set.images[idx], labels, p0.view(B, cfg.rollouts, self.n, 2), policy, "train",
                                  epoch, stage)
+                lives = self._deaths.get(("learner", 0), 0)  # before the batch: a death during it loses its update
                 res = self.run_batch(spec)
-                pending.append(res.batch)
+                pending.append((res.batch, lives))
                 correct += (res.classes.view(B, cfg.rollouts) == labels[:, None]).float().mean().item() * B
                 seen += B
                 if time.monotonic() - last > 1.0:
@@ -384,51 +388,45 @@ class WorldNode:
             test_row(epoch + 1, stage, {"train_accuracy": correct / max(seen, 1)})
         return rows
 
-    def _catch_up(self, pending: deque[int], everything: bool = False) -> None:
-        """Wait until at most `staleness` trained batches (none with `everything`) await the learner."""
+    def _catch_up(self, pending: deque[tuple[int, int]], everything: bool = False) -> None:
+        """Wait until at most `staleness` trained batches (none with `everything`) await the learner.
+
+        pending holds (batch, learner deaths when it was issued): a learner that died since then lost
+        that update, whenever it died; its restart is recognised by the first status after its new token.
+        """
         limit = 0 if everything else self.swarm.staleness
+        learner = ("learner", 0)
         while len(pending) > limit:
-            oldest = pending[0]
-            learner = ("learner", 0)
-            deaths = self._deaths.get(learner, 0)
-            seq = self.box.get(("status-seq",), 0)
+            oldest, lives = pending[0]
 
             def ready(items):
                 if ("stop",) in items:
                     raise Stop(items[("stop",)])
-                if self._deaths.get(learner, 0) > deaths:
-                    return "dead"
+                if self._deaths.get(learner, 0) > lives:  # died since: wait for the next incarnation's status
+                    back = ("alive",) + learner in items and items.get(("status-seq",), 0) > self._learner_back
+                    return ("restarted", items[("status",)]) if back else None
                 st = items.get(("status",))
-                return st if st is not None and st["batch"] >= oldest else None
+                return ("acked", st) if st is not None and st["batch"] >= oldest else None
 
-            st = self.box.wait_for(ready, self.swarm.update_timeout)
-            if st is None:
-                raise WorldError(f"the learner did not apply batch {oldest} within {self.swarm.update_timeout:g} s "
+            out = self.box.wait_for(ready, self.swarm.update_timeout + self.swarm.join_timeout)
+            if out is None:
+                why = "come back" if self._deaths.get(learner, 0) > lives else f"apply batch {oldest}"
+                raise WorldError(f"the learner did not {why} within {self.swarm.update_timeout + self.swarm.join_timeout:g} s "
                                  f"(key {keys.status(self.run)})")
-            if st == "dead":
-                log.warning("the learner died: the updates of batch %s are lost; waiting for it to resume",
-                            ", ".join(map(str, pending)))
-                pending.clear()
-                self.wait_members()
-                st = self._wait_status_after(seq)
+            how, st = out
+            if how == "restarted":
+                log.warning("the learner restarted from its checkpoint of batch %d: the updates of the batches after it "
+                            "are lost (%s were still pending)", st["batch"], ", ".join(str(b) for b, _ in pending))
                 log.info("the learner resumed at weights version %d (last batch it applied: %d)", st["version"], st["batch"])
+                pending.clear()
             else:
-                while pending and pending[0] <= st["batch"]:
+                while pending and pending[0][0] <= st["batch"]:
                     pending.popleft()
             if st["version"] < self.version:
                 log.warning("weights version went down from %d to %d", self.version, st["version"])
             self.version = st["version"]
             if st["note"]:
                 log.info("learner: %s", st["note"])
-
-    def _wait_status_after(self, seq: int) -> dict:
-        def ready(items):
-            return items.get(("status",)) if items.get(("status-seq",), 0) > seq else None
-
-        st = self.box.wait_for(ready, self.swarm.join_timeout)
-        if st is None:
-            raise WorldError(f"the learner came back but sent no status within {self.swarm.join_timeout:g} s")
-        return st
 
 
 def _names(members: list[tuple[str, int]]) -> str:

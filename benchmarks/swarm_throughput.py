@@ -55,27 +55,42 @@ def swarm_run(ckpt: Path, agents: int, graph: str, images: int, episodes: int, o
     return fig
 
 
-def vectorized_eps(ckpt: Path, agents: int, graph: str, images: int, episodes: int) -> float:
+def vectorized(ckpt: Path, agents: int, graph: str, images: int, episodes: int, tol: float = 1e-6) -> dict:
+    """The in-process evaluator's episodes/s, and the consensus rounds the swarm's agents must run:
+    vectorized ratio consensus on the very q_i of the same episodes (same graph, window, tol)."""
     import torch
 
+    from agents.consensus import diameter, ratio_consensus
     from agents.data import load_dataset
     from agents.graph import load_graph
     from learner.checkpoint import load_model
     from learner.config import TrainConfig
-    from learner.evaluate import evaluate
+    from learner.evaluate import eval_poses, evaluate
+    from learner.rollout import rollout
 
     torch.set_num_threads(1)
     net, data = load_model(ckpt)
     cfg = TrainConfig.from_dict(data["config"])
+    wcfg = cfg.world_config()
     test = load_dataset("mnist", False, download=False).subset(images)
-    mix = load_graph(graph, agents).mix_matrix()
-    evaluate(net, test.images[:episodes], test.labels[:episodes], mix, cfg.world_config(), agents, "greedy", batch=episodes)
+    g = load_graph(graph, agents)
+    mix = g.mix_matrix()
+    evaluate(net, test.images[:episodes], test.labels[:episodes], mix, wcfg, agents, "greedy", batch=episodes)  # warm-up
     t0 = time.perf_counter()
-    evaluate(net, test.images, test.labels, mix, cfg.world_config(), agents, "greedy", batch=episodes)
-    return len(test) / (time.perf_counter() - t0)
+    evaluate(net, test.images, test.labels, mix, wcfg, agents, "greedy", batch=episodes)
+    eps = len(test) / (time.perf_counter() - t0)
+    poses0 = eval_poses(wcfg, len(test), agents, 28, 28, 0)
+    rounds = []
+    with torch.no_grad():
+        for start in range(0, len(test), episodes):
+            out = rollout(net, test.images[start:start + episodes], poses0[start:start + episodes, None], mix, wcfg, "greedy")
+            q = out.q[:, 0].permute(1, 0, 2).double()  # (N, B, M): what the N agents hold
+            rounds.append(ratio_consensus(q, agents, g.edges, tol=tol, window=diameter(agents, g.edges)).rounds)
+    return {"episodes_per_s": eps, "rounds": sum(rounds) / len(rounds)}
 
 
 def consensus_rounds(agents: int, graph: str, tol: float = 1e-6) -> int:
+    """Rounds from standard-normal q (64 × 10 per agent): the graph's own figure, whatever the network."""
     import torch
 
     from agents.consensus import diameter, ratio_consensus
@@ -84,6 +99,35 @@ def consensus_rounds(agents: int, graph: str, tol: float = 1e-6) -> int:
     g = load_graph(graph, agents)
     q = torch.randn(agents, 64, 10, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     return ratio_consensus(q, agents, g.edges, tol=tol, window=diameter(agents, g.edges)).rounds
+
+
+def step_compute_ms(rows: int, steps: int = 50) -> float:
+    """One agent's step loop body without the bus (observe, perceive, step, log_softmax, argmax, move)."""
+    import torch
+
+    from agents import step as agent_step
+    from agents import world
+    from agents.config import ModelConfig
+    from agents.net import AgentNet
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    net = AgentNet(ModelConfig()).eval()
+    images, idx = torch.rand(rows, 1, 28, 28), torch.arange(rows)
+    pose = torch.full((rows, 2), 12, dtype=torch.long)
+    mix = torch.ones(1, 1)
+    with torch.inference_mode():
+        state, inbox = agent_step.initial_state(rows, 64), agent_step.zero_inbox(rows, 1, 12)
+        t0 = 0.0
+        for t in range(steps + 5):
+            if t == 5:
+                t0 = time.perf_counter()
+            obs = world.observe(images, idx, pose, 4)
+            out = agent_step.step(net, state, agent_step.perceive(net, obs, world.normalise_pose(pose, 28, 28, 4)), inbox, mix)
+            state, inbox = out.state, out.message.view(rows, 1, 12)
+            a = torch.log_softmax(out.logits, 1).argmax(1)
+            pose = world.move(pose, a, 4, 28, 28, 4)
+    return 1e3 * (time.perf_counter() - t0) / steps
 
 
 # --------------------------------------------------------------------------- raw ping-pong
@@ -183,35 +227,39 @@ def main() -> None:
     for graph in args.graphs.split(","):
         for n in (int(a) for a in args.agents.split(",")):
             fig = swarm_run(ckpt, n, graph, args.images, args.episodes, tmp)
-            vec = vectorized_eps(ckpt, n, graph, args.images, args.episodes)
+            vec = vectorized(ckpt, n, graph, args.images, args.episodes)
             row = {"graph": graph, "agents": n, "episodes_per_msg": args.episodes, "swarm_eps": fig["episodes_per_s"],
-                   "vectorized_eps": vec, "ratio": vec / fig["episodes_per_s"], "step_ms": fig["step_ms"],
-                   "exchange_ms": fig["exchange_ms"], "consensus_ms": fig["consensus_ms"],
-                   "swarm_rounds": fig["consensus_rounds"], "vectorized_rounds": consensus_rounds(n, graph),
-                   "wall_s": fig["wall_s"]}
+                   "vectorized_eps": vec["episodes_per_s"], "ratio": vec["episodes_per_s"] / fig["episodes_per_s"],
+                   "step_ms": fig["step_ms"], "exchange_ms": fig["exchange_ms"], "consensus_ms": fig["consensus_ms"],
+                   "swarm_rounds": fig["consensus_rounds"], "vectorized_rounds": vec["rounds"],
+                   "random_q_rounds": consensus_rounds(n, graph), "wall_s": fig["wall_s"]}
             rows.append(row)
             print(json.dumps(row), flush=True)
     latency = swarm_run(ckpt, 2, "complete", 256, 1, tmp)
     ping1 = pingpong(1)
     ping64 = pingpong(args.episodes)
+    compute = {"1": step_compute_ms(1), str(args.episodes): step_compute_ms(args.episodes)}
     result = {"rows": rows, "latency_1_episode": {k: latency[k] for k in ("step_ms", "exchange_ms", "batch_ms", "episodes_per_s")},
-              "pingpong_1_row_ms": ping1, "pingpong_64_rows_ms": ping64, "seconds": time.perf_counter() - started,
+              "pingpong_1_row_ms": ping1, "pingpong_64_rows_ms": ping64, "step_compute_ms": compute,
+              "load_average": os.getloadavg(), "seconds": time.perf_counter() - started,
               "command": " ".join(["python", "benchmarks/swarm_throughput.py", *sys.argv[1:]])}
     out.write_text(json.dumps(result, indent=1) + "\n")
 
     print("\n| graph | N | swarm episodes/s | vectorized episodes/s | vectorized / swarm | step ms | waiting ms/step | "
-          "consensus rounds (swarm / vectorized) | consensus ms/batch |")
+          "consensus rounds to 1e-6: swarm / vectorized (same q) / random q | consensus ms/batch |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['graph']} | {r['agents']} | {r['swarm_eps']:.0f} | {r['vectorized_eps']:.0f} | {r['ratio']:.2f}× | "
-              f"{r['step_ms']:.2f} | {r['exchange_ms']:.2f} | {r['swarm_rounds']:.0f} / {r['vectorized_rounds']} | "
-              f"{r['consensus_ms']:.1f} |")
+              f"{r['step_ms']:.2f} | {r['exchange_ms']:.2f} | {r['swarm_rounds']:.1f} / {r['vectorized_rounds']:.1f} / "
+              f"{r['random_q_rounds']} | {r['consensus_ms']:.1f} |")
     lat = result["latency_1_episode"]
     print(f"\nper-step latency, 2 agents, 1 episode per message: {lat['step_ms']:.3f} ms per step "
           f"({lat['exchange_ms']:.3f} ms of it waiting for the other agent's message)")
+    print(f"the step loop's compute alone (no bus, in-process): {compute['1']:.3f} ms per step for 1 row, "
+          f"{compute[str(args.episodes)]:.3f} ms for {args.episodes} rows")
     print(f"raw Zenoh ping-pong round trip, 1-row message: median {ping1['median_ms']:.3f} ms (p90 {ping1['p90_ms']:.3f}); "
           f"{args.episodes}-row message: median {ping64['median_ms']:.3f} ms")
-    print(f"\n{out} ({result['seconds']:.0f} s)")
+    print(f"\n{out} ({result['seconds']:.0f} s; load average {', '.join(f'{x:.1f}' for x in result['load_average'])})")
 
 
 if __name__ == "__main__":

@@ -179,6 +179,14 @@ def launch(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, gr
            predictions: str = "", summary: str = "", resume: bool = False, threads: int = 1) -> int:
     """Host the hub, run the swarm, return its exit code."""
     install()
+    try:
+        return _launch(mode, train_argv, swarm, agents, graph, checkpoint, predictions, summary, resume, threads)
+    except Shutdown:  # Ctrl-C before the children were started
+        return 130
+
+
+def _launch(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, graph: str, checkpoint: str,
+            predictions: str, summary: str, resume: bool, threads: int) -> int:
     session = None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"

@@ -24,8 +24,8 @@ class TrainConfig:
     # the network (the paper's n = 64, n_m = 12)
     hidden: int = field(default=64, metadata={"help": "n: feature/LSTM size"})
     message: int = field(default=12, metadata={"help": "n_m: message size"})
-    conv1: int = field(default=8, metadata={"help": "channels of the first conv layer"})
-    conv2: int = field(default=8, metadata={"help": "channels of the second conv layer"})
+    conv1: int = field(default=16, metadata={"help": "channels of the first conv layer"})
+    conv2: int = field(default=16, metadata={"help": "channels of the second conv layer"})
     # the optimisation
     rollouts: int = field(default=30, metadata={"help": "N_r: rollouts per image"})
     rollouts_policy: int = field(default=0, metadata={"help": "N_r in stage 2 (0 = --rollouts)"})

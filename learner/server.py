@@ -281,8 +281,9 @@ class LearnerNode:
         if g["pose_mismatches"]:
             note = f"batch {b}: {g['pose_mismatches']} replayed poses differ from the recorded ones"
             log.warning("learner: %s", note)
-        elif staleness:
-            note = f"batch {b} ran on version {traj.version}, {staleness} behind (importance ratio {g['importance_ratio']:.3f})"
+        elif staleness:  # expected with --staleness > 0: in the status, not worth a note
+            log.debug("learner: batch %d ran on version %d, %d behind (importance ratio %.3f)", b, traj.version, staleness,
+                      g["importance_ratio"])
         if self.updates % max(1, self.swarm.checkpoint_every) == 0:
             self.save()
         self._broadcast(note)

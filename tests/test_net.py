@@ -159,3 +159,22 @@ def test_random_walk_gives_the_decision_modules_no_gradient():
     generalized_pg_loss(out.log_prob, reward(out.q_bar, torch.tensor([1, 2]))).backward()
     for name, grad in _grads(net).items():
         assert _nonzero(grad) == (name.split(".")[0] in PERCEPTION_MODULES), name
+
+
+@pytest.mark.parametrize("channels,out,f", [(1, 16, 4), (16, 16, 4), (3, 8, 2), (1, 8, 8), (16, 16, 8)])
+def test_window_conv_equals_conv2d_in_value_and_gradient(channels, out, f):
+    # (16, 16, 8) has 1024 inputs: past dense_limit, so the ordinary convolution path is checked too
+    from agents.net import WindowConv2d
+
+    torch.manual_seed(f + channels)
+    conv = WindowConv2d(channels, out, 3, padding=1)
+    x = torch.randn(7, channels, f, f)
+    got = conv(x)
+    want = F.conv2d(x, conv.weight, conv.bias, padding=1)
+    assert got.shape == want.shape
+    assert torch.allclose(got, want, atol=1e-5)
+    probe = torch.randn_like(want)
+    g_got = torch.autograd.grad((got * probe).sum(), (conv.weight, conv.bias))
+    g_want = torch.autograd.grad((want * probe).sum(), (conv.weight, conv.bias))
+    for a, b in zip(g_got, g_want):
+        assert torch.allclose(a, b, atol=1e-4)

@@ -415,6 +415,16 @@ def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
 
 
 @needs_mnist
+def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
+    s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000")
+    s.wait_line(r"\[agent 1\] agent 1: weights version")
+    s.proc.send_signal(signal.SIGINT)
+    assert s.finish(timeout=30) == 130
+    s.wait_line(r"interrupted: shutting the swarm down")
+    assert not [p for p in s.pids() if alive(p)]
+
+
+@needs_mnist
 def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm, tmp_path):
     import msgpack
     import zenoh
