@@ -9,7 +9,9 @@ own prediction with.
 Episode: ``reset`` picks an image (uniformly with the env's ``np_random``, or ``options={"index": k}``)
 and the initial poses (``world.initial_poses``); each ``step`` moves every agent by one action
 (up, down, left, right; a move that would leave the image keeps the agent in place). After ``horizon``
-steps every agent is truncated (never terminated) and ``agents`` becomes empty.
+steps every agent is truncated (never terminated) and ``agents`` becomes empty. ``horizon`` counts
+moves: the trainer's T (observations per episode, T − 1 moves) is an env with ``horizon = T - 1``,
+whose episode yields T observations (the reset's and one per step).
 
 Observation per agent: ``{"window": float32 (C, f, f), "pose": int64 (y, x)}``; ``state()`` is the
 full image, float32 (C, H, W).

@@ -363,9 +363,11 @@ class AgentNode:
                 w0 = time.perf_counter()
                 inbox = self._inbox(b, t - 1, G, net.cfg.message)
                 waited += time.perf_counter() - w0
-            out = agent_step.step(net, state, percept, inbox, self.mix, decide=decide)
+            last = t == T - 1  # as in learner/rollout.py: no decision and no message after the last observation
+            out = agent_step.step(net, state, percept, inbox, self.mix, decide=decide and not last,
+                                  send=communicate and K > 0 and not last)
             state = out.state
-            if t == T - 1:
+            if last:
                 break
             if communicate and K:
                 self._publish("msg", batch=b, step=t, message=out.message)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import statistics
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -76,8 +77,10 @@ class Stats:
     consensus_seconds: float = 0.0
     rounds: int = 0
     failures: list[str] = field(default_factory=list)
+    per_batch: list[tuple[int, float, float, float]] = field(default_factory=list)  # episodes, batch, steps, waiting s
 
     def add(self, res: BatchResult, episodes: int) -> None:
+        self.per_batch.append((episodes, res.seconds, res.steps_seconds, res.exchange_seconds))
         self.episodes += episodes
         self.batches += 1
         self.disagreements += int(not res.agree)
@@ -88,7 +91,9 @@ class Stats:
         self.rounds += res.rounds
 
     def summary(self, horizon: int) -> dict[str, Any]:
+        """Totals, and medians over batches (robust to a batch whose processes were descheduled)."""
         b = max(self.batches, 1)
+        med = [statistics.median(col) for col in zip(*self.per_batch)] if self.per_batch else [0, 0.0, 0.0, 0.0]
         return {
             "episodes": self.episodes, "batches": self.batches, "failed_batches": self.failed,
             "episodes_per_s": self.episodes / self.seconds if self.seconds > 0 else 0.0,
@@ -98,6 +103,9 @@ class Stats:
             "consensus_ms": 1e3 * self.consensus_seconds / b,
             "consensus_rounds": self.rounds / b,
             "disagreements": self.disagreements,
+            "median_episodes_per_s": med[0] / med[1] if med[1] > 0 else 0.0,
+            "median_step_ms": 1e3 * med[2] / max(horizon, 1),
+            "median_exchange_ms": 1e3 * med[3] / max(horizon - 1, 1),
             "failures": self.failures[-20:],
         }
 
@@ -121,7 +129,6 @@ class WorldNode:
         self.stats = Stats()
         self._deaths: dict[tuple[str, int], int] = {}
         self._stopping = False  # after stop, processes leaving is the plan, not news
-        self._learner_back = 0  # status count when the learner's token last appeared
 
     # ------------------------------------------------------------------------------- the bus
 
@@ -161,9 +168,7 @@ class WorldNode:
             self.box.put(("result", msg["batch"], msg["sender"]), msg)
 
     def _on_status(self, msg: dict) -> None:
-        seq = self.box.get(("status-seq",), 0) + 1
         self.box.put(("status",), msg)
-        self.box.put(("status-seq",), seq)
 
     def _on_status_reply(self, reply) -> None:
         if reply.ok is not None:
@@ -179,8 +184,6 @@ class WorldNode:
         if sample.kind == zenoh.SampleKind.PUT:
             if self._deaths.get(who):
                 log.info("%s is back", name)
-            if who[0] == "learner":
-                self._learner_back = self.box.get(("status-seq",), 0)
             self.box.put(("alive",) + who, True)
         else:
             self._deaths[who] = self._deaths.get(who, 0) + 1
@@ -364,20 +367,21 @@ class WorldNode:
             gen = epoch_generator(cfg, epoch)
             order = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
             policy = "uniform" if stage == 1 else "sample"
+            R = cfg.rollouts_in(stage)
             correct, seen = 0.0, 0
             last = time.monotonic()
             for first in range(0, len(order), cfg.batch_size):
                 idx = order[first : first + cfg.batch_size]
                 B = len(idx)
-                p0 = world.initial_poses(self.wcfg.layout, B * cfg.rollouts, self.n, H, W, self.wcfg.window, gen)
+                p0 = world.initial_poses(self.wcfg.layout, B * R, self.n, H, W, self.wcfg.window, gen)
                 self._catch_up(pending)
                 labels = train_set.labels[idx]
-                spec = BatchSpec(idx, train_set.images[idx], labels, p0.view(B, cfg.rollouts, self.n, 2), policy, "train",
+                spec = BatchSpec(idx, train_set.images[idx], labels, p0.view(B, R, self.n, 2), policy, "train",
                                  epoch, stage)
                 lives = self._deaths.get(("learner", 0), 0)  # before the batch: a death during it loses its update
                 res = self.run_batch(spec)
                 pending.append((res.batch, lives))
-                correct += (res.classes.view(B, cfg.rollouts) == labels[:, None]).float().mean().item() * B
+                correct += (res.classes.view(B, R) == labels[:, None]).float().mean().item() * B
                 seen += B
                 if time.monotonic() - last > 1.0:
                     last = time.monotonic()
@@ -402,19 +406,19 @@ class WorldNode:
             def ready(items):
                 if ("stop",) in items:
                     raise Stop(items[("stop",)])
-                if self._deaths.get(learner, 0) > lives:  # died since: wait for the next incarnation's status
-                    back = ("alive",) + learner in items and items.get(("status-seq",), 0) > self._learner_back
-                    return ("restarted", items[("status",)]) if back else None
+                if self._deaths.get(learner, 0) > lives:  # died since that batch was issued: its update is lost
+                    return ("restarted", None)
                 st = items.get(("status",))
                 return ("acked", st) if st is not None and st["batch"] >= oldest else None
 
-            out = self.box.wait_for(ready, self.swarm.update_timeout + self.swarm.join_timeout)
+            out = self.box.wait_for(ready, self.swarm.update_timeout)
             if out is None:
-                why = "come back" if self._deaths.get(learner, 0) > lives else f"apply batch {oldest}"
-                raise WorldError(f"the learner did not {why} within {self.swarm.update_timeout + self.swarm.join_timeout:g} s "
+                raise WorldError(f"the learner did not apply batch {oldest} within {self.swarm.update_timeout:g} s "
                                  f"(key {keys.status(self.run)})")
             how, st = out
             if how == "restarted":
+                self.wait_members()
+                st = self._status_of_live_learner()
                 log.warning("the learner restarted from its checkpoint of batch %d: the updates of the batches after it "
                             "are lost (%s were still pending)", st["batch"], ", ".join(str(b) for b, _ in pending))
                 log.info("the learner resumed at weights version %d (last batch it applied: %d)", st["version"], st["batch"])
@@ -427,6 +431,20 @@ class WorldNode:
             self.version = st["version"]
             if st["note"]:
                 log.info("learner: %s", st["note"])
+
+
+    def _status_of_live_learner(self) -> dict:
+        """The status of the learner that holds the token now: asked of its queryable (a dead learner
+        answers nothing), since its first publication may have arrived before its token did."""
+        self.box.pop(("status",))
+        deadline = time.monotonic() + self.swarm.join_timeout
+        while time.monotonic() < deadline:
+            self.session.get(keys.status(self.run), self._on_status_reply, timeout=1.0)
+            st = self.box.wait_for(lambda items: items.get(("status",)), 1.0)
+            if st is not None:
+                return st
+        raise WorldError(f"the learner came back but answered no status query within {self.swarm.join_timeout:g} s "
+                         f"(key {keys.status(self.run)})")
 
 
 def _names(members: list[tuple[str, int]]) -> str:

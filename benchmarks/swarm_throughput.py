@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -76,17 +77,23 @@ def vectorized(ckpt: Path, agents: int, graph: str, images: int, episodes: int, 
     g = load_graph(graph, agents)
     mix = g.mix_matrix()
     evaluate(net, test.images[:episodes], test.labels[:episodes], mix, wcfg, agents, "greedy", batch=episodes)  # warm-up
-    t0 = time.perf_counter()
-    evaluate(net, test.images, test.labels, mix, wcfg, agents, "greedy", batch=episodes)
-    eps = len(test) / (time.perf_counter() - t0)
     poses0 = eval_poses(wcfg, len(test), agents, 28, 28, 0)
+    times = []
+    t0 = time.perf_counter()
+    for start in range(0, len(test), episodes):  # evaluate(..., batch=episodes), one batch at a time for the median
+        t = time.perf_counter()
+        evaluate(net, test.images[start:start + episodes], test.labels[start:start + episodes], mix, wcfg, agents,
+                 "greedy", batch=episodes, poses0=poses0[start:start + episodes])
+        times.append(time.perf_counter() - t)
+    eps = len(test) / (time.perf_counter() - t0)
+    median_eps = min(episodes, len(test)) / statistics.median(times)
     rounds = []
     with torch.no_grad():
         for start in range(0, len(test), episodes):
             out = rollout(net, test.images[start:start + episodes], poses0[start:start + episodes, None], mix, wcfg, "greedy")
             q = out.q[:, 0].permute(1, 0, 2).double()  # (N, B, M): what the N agents hold
             rounds.append(ratio_consensus(q, agents, g.edges, tol=tol, window=diameter(agents, g.edges)).rounds)
-    return {"episodes_per_s": eps, "rounds": sum(rounds) / len(rounds)}
+    return {"episodes_per_s": eps, "median_episodes_per_s": median_eps, "rounds": sum(rounds) / len(rounds)}
 
 
 def consensus_rounds(agents: int, graph: str, tol: float = 1e-6) -> int:
@@ -230,6 +237,8 @@ def main() -> None:
             vec = vectorized(ckpt, n, graph, args.images, args.episodes)
             row = {"graph": graph, "agents": n, "episodes_per_msg": args.episodes, "swarm_eps": fig["episodes_per_s"],
                    "vectorized_eps": vec["episodes_per_s"], "ratio": vec["episodes_per_s"] / fig["episodes_per_s"],
+                   "swarm_eps_median": fig["median_episodes_per_s"], "vectorized_eps_median": vec["median_episodes_per_s"],
+                   "ratio_median": vec["median_episodes_per_s"] / fig["median_episodes_per_s"],
                    "step_ms": fig["step_ms"], "exchange_ms": fig["exchange_ms"], "consensus_ms": fig["consensus_ms"],
                    "swarm_rounds": fig["consensus_rounds"], "vectorized_rounds": vec["rounds"],
                    "random_q_rounds": consensus_rounds(n, graph), "wall_s": fig["wall_s"]}
@@ -239,22 +248,25 @@ def main() -> None:
     ping1 = pingpong(1)
     ping64 = pingpong(args.episodes)
     compute = {"1": step_compute_ms(1), str(args.episodes): step_compute_ms(args.episodes)}
-    result = {"rows": rows, "latency_1_episode": {k: latency[k] for k in ("step_ms", "exchange_ms", "batch_ms", "episodes_per_s")},
+    result = {"rows": rows, "latency_1_episode": {k: latency[k] for k in ("step_ms", "exchange_ms", "median_step_ms",
+                                                                           "median_exchange_ms", "batch_ms", "episodes_per_s")},
               "pingpong_1_row_ms": ping1, "pingpong_64_rows_ms": ping64, "step_compute_ms": compute,
               "load_average": os.getloadavg(), "seconds": time.perf_counter() - started,
               "command": " ".join(["python", "benchmarks/swarm_throughput.py", *sys.argv[1:]])}
     out.write_text(json.dumps(result, indent=1) + "\n")
 
-    print("\n| graph | N | swarm episodes/s | vectorized episodes/s | vectorized / swarm | step ms | waiting ms/step | "
-          "consensus rounds to 1e-6: swarm / vectorized (same q) / random q | consensus ms/batch |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| graph | N | swarm episodes/s | vectorized episodes/s | vectorized / swarm | same, medians over batches | "
+          "step ms | waiting ms/step | consensus rounds to 1e-6: swarm / vectorized (same q) / random q | consensus ms/batch |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['graph']} | {r['agents']} | {r['swarm_eps']:.0f} | {r['vectorized_eps']:.0f} | {r['ratio']:.2f}× | "
+              f"{r['swarm_eps_median']:.0f} / {r['vectorized_eps_median']:.0f} = {r['ratio_median']:.2f}× | "
               f"{r['step_ms']:.2f} | {r['exchange_ms']:.2f} | {r['swarm_rounds']:.1f} / {r['vectorized_rounds']:.1f} / "
               f"{r['random_q_rounds']} | {r['consensus_ms']:.1f} |")
     lat = result["latency_1_episode"]
     print(f"\nper-step latency, 2 agents, 1 episode per message: {lat['step_ms']:.3f} ms per step "
-          f"({lat['exchange_ms']:.3f} ms of it waiting for the other agent's message)")
+          f"({lat['exchange_ms']:.3f} ms of it waiting for the other agent's message); medians over batches: "
+          f"{lat['median_step_ms']:.3f} ms ({lat['median_exchange_ms']:.3f} ms waiting)")
     print(f"the step loop's compute alone (no bus, in-process): {compute['1']:.3f} ms per step for 1 row, "
           f"{compute[str(args.episodes)]:.3f} ms for {args.episodes} rows")
     print(f"raw Zenoh ping-pong round trip, 1-row message: median {ping1['median_ms']:.3f} ms (p90 {ping1['p90_ms']:.3f}); "

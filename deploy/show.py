@@ -65,7 +65,7 @@ def show(
         bottom.imshow(masked, cmap=cmap, vmin=0, vmax=1)
         ok = "✓" if pred[k] == labels[k] else "✗"
         top.set_title(f"label {labels[k].item()} → {pred[k].item()} {ok}", fontsize=8)
-        bottom.set_title(f"seen: {mask.mean() * 100:.0f}% of pixels", fontsize=7)
+        bottom.set_xlabel(f"seen: {mask.mean() * 100:.0f}% of pixels", fontsize=7)
         for ax in (top, bottom):
             ax.set_xticks([])
             ax.set_yticks([])

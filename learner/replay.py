@@ -26,6 +26,7 @@ class Trajectories:
     batch: int
     version: int  # the oldest weights version among the agents' parts
     policy: str  # the behaviour policy: uniform, sample or greedy
+    image_ids: torch.Tensor  # (B,) the images' indices in the world's dataset; episode (b, r) is row b·R + r
     images: torch.Tensor  # (B, C, H, W)
     labels: torch.Tensor  # (B,)
     poses0: torch.Tensor  # (B, R, N, 2)
@@ -42,7 +43,7 @@ class Replayed:
     out: Rollout
 
 
-def join(batch: int, images: torch.Tensor, labels: torch.Tensor, poses0: torch.Tensor,
+def join(batch: int, image_ids: torch.Tensor, images: torch.Tensor, labels: torch.Tensor, poses0: torch.Tensor,
          parts: Sequence[Mapping[str, torch.Tensor]], versions: Sequence[int], policy: str) -> Trajectories:
     """Stack the N agents' parts (part i from agent i: poses (T, G, 2), actions (T−1, G), log_prob (G,), q (G, M))."""
     B, R, N, _ = poses0.shape
@@ -60,7 +61,9 @@ def join(batch: int, images: torch.Tensor, labels: torch.Tensor, poses0: torch.T
     poses = torch.stack([p["poses"] for p in parts], dim=2).view(T, B, R, N, 2)
     log_prob = torch.stack([p["log_prob"] for p in parts], dim=-1).sum(-1).view(B, R)
     q = torch.stack([p["q"] for p in parts], dim=1).view(B, R, N, M)
-    return Trajectories(batch, min(versions), policy, images, labels, poses0, actions, poses, log_prob, q)
+    if tuple(image_ids.shape) != (B,) or tuple(labels.shape) != (B,):
+        raise ValueError(f"batch {batch}: {tuple(image_ids.shape)} image ids, {tuple(labels.shape)} labels for {B} images")
+    return Trajectories(batch, min(versions), policy, image_ids, images, labels, poses0, actions, poses, log_prob, q)
 
 
 def replay(net: AgentNet, traj: Trajectories, mix: torch.Tensor, cfg: WorldConfig, reward_kind: str = "l2",

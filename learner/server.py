@@ -67,6 +67,7 @@ class LearnerNode:
         self._note = note
         self._checked = 0  # updates whose trajectories ran on the version being trained (staleness 0)
         self._worst_gap = 0.0  # the largest |recorded − replayed log p| among them
+        self._worst_q_gap = 0.0  # the largest |recorded − replayed q_i| among them
         self._weights_bytes = b""
         self._status_bytes = b""
 
@@ -197,8 +198,8 @@ class LearnerNode:
         except Stop as stop:
             log.info("learner: stop (%s) after %d updates; weights version %d", stop, self.updates, self.version)
             if self.training:
-                log.info("learner: replay check: max |recorded - replayed log p| = %.3g over %d on-policy updates",
-                         self._worst_gap, self._checked)
+                log.info("learner: replay check: max |recorded - replayed log p| = %.3g, max |recorded - replayed q| = %.3g "
+                         "over %d on-policy updates", self._worst_gap, self._worst_q_gap, self._checked)
             if self.training and self.updates:
                 path = self.save(final=True)
                 log.info("learner: checkpoint %s", path)
@@ -245,8 +246,8 @@ class LearnerNode:
         outcome, _ = self.box.pop(("ok", b))
         self.box.discard(lambda k: k[0] in ("ep", "traj", "ok") and k[1] < b)
         try:
-            traj = replay.join(b, ep["images"], outcome["labels"], ep["poses0"], parts, [p["version"] for p in parts],
-                               ep["policy"])
+            traj = replay.join(b, ep["image_ids"], ep["images"], outcome["labels"], ep["poses0"], parts,
+                               [p["version"] for p in parts], ep["policy"])
             if int(traj.labels.min()) < 0 or int(traj.labels.max()) >= self.net.cfg.classes:
                 raise ValueError(f"batch {b}: labels outside 0..{self.net.cfg.classes - 1}")
         except (ValueError, RuntimeError) as exc:
@@ -272,6 +273,7 @@ class LearnerNode:
         if staleness == 0:
             self._checked += 1
             self._worst_gap = max(self._worst_gap, g["logprob_gap"])
+            self._worst_q_gap = max(self._worst_q_gap, g["q_gap"])
         self.version += 1
         self.updates += 1
         self.last_batch = b

@@ -241,7 +241,7 @@ def test_replayed_update_equals_the_vectorized_trainers(policy):
                           poses=out.poses[:, :, :, i].reshape(-1, G, 2), actions=out.actions[:, :, :, i].reshape(-1, G),
                           log_prob=lp.detach(), q=out.q[:, :, i].reshape(G, -1).detach())
         parts.append(wire.decode("trajectory", raw, run="t", sender=i))
-    traj = replay.join(0, images, labels, p0, parts, [p["version"] for p in parts], policy)
+    traj = replay.join(0, torch.arange(B), images, labels, p0, parts, [p["version"] for p in parts], policy)
     rep = replay.replay(net, traj, mix, wcfg, "l2")
     got = torch.autograd.grad(rep.loss, params)
     assert abs(rep.loss.item() - loss.item()) < 1e-6
@@ -285,20 +285,21 @@ def _per_agent(net, images, p0, mix, wcfg, actions):
 def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_set):
     out = tmp_path / "run"
     s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "4096", "--test-subset", "500",
-              "--epochs-walk", "1", "--epochs-policy", "0", "--rollouts", "2", "--lr", "0.003", "--reward", "ce",
-              "--out", str(out))
+              "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.003", "--lr-policy", "0.003",
+              "--reward", "ce", "--out", str(out))
     assert s.finish(timeout=150) == 0, s.text()
     rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
     before, after = rows[0]["test_greedy"], rows[-1]["test_greedy"]
     assert after > before + 0.05, (before, after)
-    # the learner replayed exactly what the agents did (same weights version: on-policy)
-    gap = float(s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+) over (\d+)")[1].group(1))
-    assert gap < 1e-4
+    # the learner replayed exactly what the agents did (on-policy: the same weights version), both stages
+    m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
+                    r"over (\d+) on-policy updates")[1]
+    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 2 * 4096 // 64
     # the swarm-trained checkpoint is a core checkpoint: the vectorized evaluator agrees with the swarm's test accuracy
     from learner.checkpoint import load_model
 
     net, data = load_model(out / "last.pt")
-    assert data["weights_version"] == 4096 // 64
+    assert data["weights_version"] == 2 * 4096 // 64 and data["stage"] == 2
     ev, *_ = vectorized(out / "last.pt", test_set, "complete", 2, 500)
     assert abs(ev.accuracy - after) < 1e-9
 
