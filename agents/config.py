@@ -9,8 +9,21 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 
+class DictConfig:
+    """to_dict/from_dict for the config dataclasses; from_dict ignores unknown keys, so a
+    checkpoint written by a newer maic (with more fields) still loads."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
 @dataclass
-class ModelConfig:
+class ModelConfig(DictConfig):
     """Sizes of the per-agent network (one set of weights shared by every agent)."""
 
     window: int = 4  # f: side of the square observation window, pixels
@@ -24,17 +37,10 @@ class ModelConfig:
     conv1: int = 16  # channels of the first conv layer of the feature CNN
     conv2: int = 16  # channels of the second conv layer
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})
 
 
 @dataclass
-class WorldConfig:
+class WorldConfig(DictConfig):
     """How agents move over an image and where they start."""
 
     window: int = 4  # f
@@ -46,10 +52,3 @@ class WorldConfig:
     def move(self) -> int:
         return self.stride or self.window
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "WorldConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})

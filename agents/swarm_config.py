@@ -4,14 +4,14 @@ their flags from these fields, defaults included.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass, field
 
+from agents.config import DictConfig
 from bus.session import DEFAULT_HUB, BusConfig
 
 
 @dataclass
-class SwarmConfig:
+class SwarmConfig(DictConfig):
     run: str = field(default="maic", metadata={"help": "run name: the <run> in every key expression"})
     hub: str = field(default=DEFAULT_HUB, metadata={"help": "Zenoh endpoint of the hub every process connects to"})
     zenoh_config: str = field(default="", metadata={"help": "Zenoh JSON5 config file used as it is (default $ZENOH_CONFIG, else loopback)"})
@@ -33,10 +33,3 @@ class SwarmConfig:
     def bus(self, serve_hub: bool = False) -> BusConfig:
         return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config)
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "SwarmConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})

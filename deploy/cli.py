@@ -40,8 +40,7 @@ def add_config_flags(parser: argparse.ArgumentParser, cls=TrainConfig, only: Seq
 
 
 def config_from_args(args: argparse.Namespace, cls=TrainConfig):
-    names = {f.name for f in fields(cls)}
-    return cls(**{k: v for k, v in vars(args).items() if k in names})
+    return cls.from_dict(vars(args))
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -5,14 +5,13 @@ it gives values; the rest are choices measured here (docs/CHOICES.md says what g
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass, field
 
-from agents.config import ModelConfig, WorldConfig
+from agents.config import DictConfig, ModelConfig, WorldConfig
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(DictConfig):
     # the swarm
     agents: int = field(default=2, metadata={"help": "N: number of agents"})
     graph: str = field(default="complete", metadata={"help": "communication graph: a built-in name or a graph file"})
@@ -65,10 +64,3 @@ class TrainConfig:
             message=self.message, classes=classes, conv1=self.conv1, conv2=self.conv2,
         )
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})
