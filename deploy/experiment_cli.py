@@ -22,6 +22,8 @@ def add_commands(sub, eval_flags=None) -> None:
     p.add_argument("--out", default="", help="run folder (default runs/experiments/NAME-BUDGET); rerun with it to resume")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0 = all cores)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="cells trained at once, each in its own process with --threads threads (2 on a 2-core machine)")
     p.add_argument("--data-dir", default="", help="dataset folder (default $MAIC_DATA_DIR or ~/.cache/maic/data)")
     p.add_argument("--estimate", action="store_true", help="print the estimated cost on one CPU core and exit")
     p.set_defaults(func=cmd_experiment)
@@ -39,13 +41,16 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             raise ValueError(f"--device {args.device}: no CUDA device is available here")
     for name in names:
         if args.estimate:
-            print(f"{name}: {cost.minutes(estimate(name, args.budget))} on one CPU core (budget {args.budget})")
+            seconds = estimate(name, args.budget)
+            wall = f", about {cost.minutes(seconds / args.jobs)} with --jobs {args.jobs}" if args.jobs > 1 else ""
+            print(f"{name}: {cost.minutes(seconds)} on one CPU core{wall} (budget {args.budget})")
             continue
         if args.out:
             out = Path(args.out) / name if args.name == "all" else Path(args.out)
         else:
             out = default_out(name, args.budget)
-        outcome = run_experiment(name, args.budget, out, device=args.device, threads=args.threads, data_dir=args.data_dir)
+        outcome = run_experiment(name, args.budget, out, device=args.device, threads=args.threads, data_dir=args.data_dir,
+                                 jobs=args.jobs)
         print(outcome.table[0])
         for figure in outcome.figures:
             print(figure, file=sys.stderr)

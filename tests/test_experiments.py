@@ -164,6 +164,23 @@ def test_resume_recomputes_only_the_missing_cell(data, runs, tmp_path):
 
 
 @needs_mnist
+def test_parallel_cells_give_the_sequential_results(data, runs, tmp_path):
+    """--jobs 2: two worker processes, each loading the data itself, train what one process trains."""
+    sequential = smoke("communication", data, runs)
+    out = tmp_path / "communication"
+    outcome = run_experiment("communication", "smoke", out, data_dir=DATA, jobs=2)
+    assert sorted(outcome.computed) == ["with_messages", "without_messages"] and outcome.skipped == []
+    for cell in outcome.computed:
+        ours = json.loads((out / "cells" / cell / "result.json").read_text())
+        theirs = json.loads((sequential / "cells" / cell / "result.json").read_text())
+        for key in ("walk", "greedy", "sample"):
+            assert ours[key] == theirs[key], (cell, key)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "train_seconds"} for r in rows]  # noqa: E731
+    assert strip(read_csv(out / "results.csv")[1]) == strip(read_csv(sequential / "results.csv")[1])
+    assert run_experiment("communication", "smoke", out, data_dir=DATA, jobs=2).skipped == outcome.computed
+
+
+@needs_mnist
 def test_a_run_folder_refuses_other_settings(data, runs, tmp_path):
     out = tmp_path / "communication"
     shutil.copytree(smoke("communication", data, runs), out)

@@ -21,13 +21,19 @@ PAPER_ROLLOUTS = 25
 
 @dataclass(frozen=True)
 class Quick(common.Quick):
-    """About 22 min on one core by cost.py: 10 cells (Σ N = 39 agents) × 15,000 images × (4 walk
-    + 3 policy epochs) × N_r=4 at T=4, 5,000 test images."""
+    """About 24 min on one core by cost.py (N_r=1 runs about 1.8 times slower per episode than
+    the model says): 10 cells (Σ N = 39 agents) × 45,000 images × 4 walk epochs at N_r=1 and lr
+    3e-3, then 1 policy epoch at N_r=4, T=4, 5,000 test images. Sized like the sweep's quick
+    budget, for the same reason: many cells, few updates each (docs/EXPERIMENTS.md). The first
+    quick budget (15,000 images, 4 + 3 epochs at N_r=4, lr 1e-3) gave 68.06% / 72.44% (walk /
+    policy) at N=2 where a 60,000-image run gets 86.88% / 92.40% (generalization)."""
 
     epochs_walk: int = 4
-    epochs_policy: int = 3
+    epochs_policy: int = 1
     rollouts: int = 4
-    train_subset: int = 15000
+    rollouts_walk: int = 1
+    lr: float = 3e-3
+    train_subset: int = 45000
     test_subset: int = 5000
 
 

@@ -31,6 +31,8 @@ class Budget:
     epochs_walk: int = 30
     epochs_policy: int = 20
     rollouts: int = 0  # N_r in both stages; 0 = the value the paper uses for this experiment
+    rollouts_walk: int = 0  # N_r in stage 1 only (0 = rollouts): random walks gain more from distinct images
+    lr: float = 0.0  # Adam learning rate of stage 1 (0 = recommended()'s)
     train_subset: int = 0  # first K training images (0 = all 60,000)
     test_subset: int = 0  # first K test images (0 = all 10,000)
     batch_size: int = 64
@@ -113,6 +115,10 @@ def cell_config(budget: Budget, paper_rollouts: int, **settings: Any) -> TrainCo
         test_subset=budget.test_subset,
         batch_size=budget.batch_size,
     )
+    if budget.rollouts_walk:
+        sizes.update(rollouts=budget.rollouts_walk, rollouts_policy=budget.rollouts_for(paper_rollouts))
+    if budget.lr:
+        sizes.update(lr=budget.lr)
     sizes.update(settings)
     return recommended(**sizes)
 

@@ -4,6 +4,10 @@ Every cell trains into its own folder, out/cells/NAME, through learner.train.tra
 cell leaves result.json there (written last and atomically: it is the done marker), so a rerun
 skips it; an interrupted cell resumes from its last.pt. The report turns the cells' results
 into PNG figures and a results table (results.md, results.csv) in the run folder.
+
+Cells are independent, so `jobs` > 1 trains the pending ones in that many worker processes
+(each with `threads` torch threads and its own copy of the data); the parent then reads every
+result.json back and writes the report, exactly as a rerun would.
 """
 from __future__ import annotations
 
@@ -12,6 +16,8 @@ import os
 import platform
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+import multiprocessing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -177,6 +183,43 @@ def run_cell(ctx: Context, cell: Cell, index: int, total: int) -> dict[str, Any]
     return result
 
 
+_worker: Context | None = None
+
+
+def _start_worker(name: str, plan: Budget, out: Path, device: str, threads: int, data_dir: str) -> None:
+    """Worker initializer: its own data and Context, so only a cell index crosses the pipe."""
+    global _worker
+    from learner.experiments import get
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    dataset = get(name).cells(plan)[0].cfg.dataset
+    _worker = Context(name, plan, out, load_dataset(dataset, True, data_dir or None),
+                      load_dataset(dataset, False, data_dir or None), device, threads, data_dir)
+
+
+def _run_in_worker(index: int) -> str:
+    from learner.experiments import get
+
+    assert _worker is not None, "worker not initialised"
+    cells = get(_worker.name).cells(_worker.budget)
+    run_cell(_worker, cells[index], index, len(cells))
+    return cells[index].name
+
+
+def run_parallel(name: str, plan: Budget, out: Path, device: str, threads: int, data_dir: str,
+                 pending: list[int], jobs: int) -> list[str]:
+    """Train the `pending` cells in `jobs` spawned processes; the names of the cells they finished.
+    A failing cell stops the experiment with its error, as in the sequential loop; cells that
+    finished stay done, and the interrupted ones resume on the next run."""
+    workers = min(jobs, len(pending))
+    print(f"[{name}] {len(pending)} cells to train in {workers} processes", file=sys.stderr, flush=True)
+    spawn = multiprocessing.get_context("spawn")  # fork would copy torch's thread pools
+    with ProcessPoolExecutor(max_workers=workers, mp_context=spawn, initializer=_start_worker,
+                             initargs=(name, plan, out, device, threads, data_dir)) as pool:
+        return list(pool.map(_run_in_worker, pending))
+
+
 def machine(device: str) -> dict[str, Any]:
     info = {"platform": platform.platform(), "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
             "torch": torch.__version__, "device": device, "threads": torch.get_num_threads()}
@@ -214,8 +257,10 @@ def run_experiment(
     data_dir: str = "",
     train_set: ImageSet | None = None,
     test_set: ImageSet | None = None,
+    jobs: int = 1,
 ) -> Outcome:
-    """Run (or finish) experiment `name` into `out`; the data sets may be passed in preloaded."""
+    """Run (or finish) experiment `name` into `out`; the data sets may be passed in preloaded.
+    `jobs` > 1 trains pending cells in that many processes (they load the data themselves)."""
     from learner.experiments import get
 
     module = get(name)
@@ -234,9 +279,15 @@ def run_experiment(
     total = sum(c.seconds() for c in cells)
     ctx.log(f"{module.TITLE}: {len(cells)} cells, budget {plan.name}, estimate {cost.minutes(total)} on one CPU core -> {out}")
     start = time.perf_counter()
+    pending = [i for i, c in enumerate(cells) if not (ctx.cell_dir(c.name) / RESULT).exists()]
+    if jobs > 1 and len(pending) > 1:
+        ctx.computed.extend(run_parallel(name, plan, out, device, threads, data_dir, pending, jobs))
     results = {}
     for i, cell in enumerate(cells):
-        results[cell.name] = run_cell(ctx, cell, i, len(cells))
+        if cell.name in ctx.computed:  # trained by a worker just now: read its result back
+            results[cell.name] = json.loads((ctx.cell_dir(cell.name) / RESULT).read_text())
+        else:
+            results[cell.name] = run_cell(ctx, cell, i, len(cells))
     report = module.report(ctx, results)
     paths = tables.write(report.table, out)
     seconds = time.perf_counter() - start

@@ -22,14 +22,21 @@ PAPER_ROLLOUTS = 30
 
 @dataclass(frozen=True)
 class Quick(common.Quick):
-    """About 23 min on one core by cost.py (at 1,500 images/s for f=4, T=7, N=2, N_r=4): 20 cells
-    × 12,000 images × (4 walk + 3 policy epochs; T=1: walk only) × N_r=4, 5,000 test images.
-    The cells' Σ N·T is 200, fourteen times one f=4, T=7 run, hence the subset."""
+    """About 30 min on one core by cost.py (at 1,500 images/s for f=4, T=7, N=2, N_r=4; N_r=1 runs
+    about 1.8 times slower per episode than that model says): 20 cells × 48,000 images × 4 walk
+    epochs at N_r=1 and lr 3e-3, then 1 policy epoch at N_r=4 (T=1: walk only); 5,000 test images.
+
+    Measured on the f=2, T=9 cell (stage 1 only, 4 epochs, test accuracy of random walks): 12,000
+    images at N_r=4 and lr 1e-3 gave 43.1%, at lr 3e-3 56.5%, at lr 1e-2 58.2%; 48,000 images at
+    N_r=1 and lr 3e-3 67.5% for 1.8 times the time. With twenty cells, each gets few updates, so
+    distinct images and a larger step matter most (docs/CHOICES.md)."""
 
     epochs_walk: int = 4
-    epochs_policy: int = 3
+    epochs_policy: int = 1
     rollouts: int = 4
-    train_subset: int = 12000
+    rollouts_walk: int = 1
+    lr: float = 3e-3
+    train_subset: int = 48000
     test_subset: int = 5000
 
 
