@@ -18,6 +18,8 @@ class TrainConfig(DictConfig):
     window: int = field(default=4, metadata={"help": "f: window side in pixels"})
     stride: int = field(default=0, metadata={"help": "f_m: pixels per move (0 = the window size)"})
     horizon: int = field(default=7, metadata={"help": "T: observations per episode"})
+    horizon_min: int = field(default=0, metadata={"help": "train with T drawn per batch from [this, --horizon] (0 = fixed T)"})
+    agents_min: int = field(default=0, metadata={"help": "train with N drawn per batch from [this, --agents] (0 = fixed N; built-in graphs)"})
     layout: str = field(default="inner", metadata={"help": "initial poses: inner, inner-random, centre, corners, spread, random or 'y,x;y,x'"})
     communicate: bool = field(default=True, metadata={"help": "exchange messages during the horizon"})
     # the network (the paper's n = 64, n_m = 12)
@@ -47,6 +49,13 @@ class TrainConfig(DictConfig):
     device: str = field(default="cpu", metadata={"help": "torch device: cpu or cuda"})
     out: str = field(default="runs/latest", metadata={"help": "run folder: checkpoints, metrics, figures"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
+
+    def __post_init__(self) -> None:
+        for name, top in (("horizon_min", self.horizon), ("agents_min", self.agents)):
+            low = getattr(self, name)
+            if low and not 1 <= low <= top:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"{flag} {low}: must be 0 (fixed) or between 1 and --{name.split('_')[0]} {top}")
 
     def rollouts_in(self, stage: int) -> int:
         return self.rollouts_policy if stage == 2 and self.rollouts_policy else self.rollouts

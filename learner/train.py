@@ -8,7 +8,7 @@ uninterrupted run would.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from agents import world
 from agents.data import ImageSet, load_dataset
-from agents.graph import Graph, load_graph
+from agents.graph import BUILTINS, Graph, load_graph
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
 from learner.config import TrainConfig
@@ -34,6 +34,16 @@ class Run:
     graph: Graph
     mix: torch.Tensor
     net: AgentNet
+    mixes: dict[int, torch.Tensor] = field(default_factory=dict)  # N -> mix matrix, for --agents-min
+
+    def mix_for(self, agents: int) -> torch.Tensor:
+        """The mix matrix of the run's graph on `agents` agents (built-in graphs only)."""
+        if agents == self.cfg.agents:
+            return self.mix
+        if agents not in self.mixes:
+            graph = load_graph(self.cfg.graph, agents, need_strong=agents > 1)
+            self.mixes[agents] = graph.mix_matrix().to(self.cfg.device)
+        return self.mixes[agents]
 
 
 def set_threads(threads: int) -> None:
@@ -45,6 +55,9 @@ def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: Image
     """Data, graph and a freshly initialised network (seeded) for `cfg`."""
     set_threads(cfg.threads)
     graph = load_graph(cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
+    if cfg.agents_min and cfg.graph.partition(":")[0] not in BUILTINS:
+        raise ValueError(f"--agents-min needs a built-in graph (one of {', '.join(sorted(BUILTINS))}); "
+                         f"the graph file {cfg.graph} has a fixed number of agents")
     if train_set is None:
         train_set = load_dataset(cfg.dataset, True, cfg.data_dir or None, cfg.download)
     if test_set is None:
@@ -74,6 +87,13 @@ def epoch_generator(cfg: TrainConfig, epoch: int, device: str = "cpu") -> torch.
     return torch.Generator(device=device).manual_seed(cfg.seed * 1_000_003 + epoch)
 
 
+def draw(low: int, high: int, gen: torch.Generator) -> int:
+    """Uniform in [low, high]; `high` itself when low is 0 (fixed), without touching `gen`."""
+    if not low or low == high:
+        return high
+    return int(torch.randint(low, high + 1, (1,), generator=gen))
+
+
 def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True) -> dict[str, float]:
     cfg, net = run.cfg, run.net
     stage = stage_of(cfg, epoch)
@@ -92,8 +112,11 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
         idx = order[first : first + cfg.batch_size]
         imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
         B, R = len(idx), cfg.rollouts_in(stage)
-        p0 = world.initial_poses(wcfg.layout, B * R, cfg.agents, H, W, cfg.window, pose_gen)
-        out = rollout(net, imgs, p0.view(B, R, cfg.agents, 2).to(cfg.device), run.mix, wcfg, policy,
+        # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
+        T, N = draw(cfg.horizon_min, cfg.horizon, pose_gen), draw(cfg.agents_min, cfg.agents, pose_gen)
+        p0 = world.initial_poses(wcfg.layout, B * R, N, H, W, cfg.window, pose_gen)
+        out = rollout(net, imgs, p0.view(B, R, N, 2).to(cfg.device), run.mix_for(N),
+                      wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), policy,
                       generator=gen, communicate=cfg.communicate)
         r = reward(out.q_bar, labs, cfg.reward)
         loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
@@ -199,5 +222,7 @@ def train(
 
 
 def describe(cfg: TrainConfig) -> str:
-    return (f"N={cfg.agents} f={cfg.window} T={cfg.horizon} N_r={cfg.rollouts} graph={cfg.graph} "
+    n = f"{cfg.agents_min}..{cfg.agents}" if cfg.agents_min and cfg.agents_min < cfg.agents else f"{cfg.agents}"
+    t = f"{cfg.horizon_min}..{cfg.horizon}" if cfg.horizon_min and cfg.horizon_min < cfg.horizon else f"{cfg.horizon}"
+    return (f"N={n} f={cfg.window} T={t} N_r={cfg.rollouts} graph={cfg.graph} "
             f"layout={cfg.layout} reward={cfg.reward}")

@@ -41,7 +41,7 @@ EXPECTED = {
     "agents": (("agents.png", "agents_curves.png"),
                ["graph", "agents", "random_walk", "policy", "policy_sampled", "error_reduction", "cell", "train_seconds"], 12),
     "messages": (("messages_tsne.png",), ["time", "points", "knn_accuracy", "method"], 2),
-    "generalization": (("generalization.png",), ["test", "trained", "executed", "random_walk", "policy", "as_trained"], 12),
+    "generalization": (("generalization.png",), ["test", "trained", "executed", "random_walk", "policy", "as_trained"], 28),
 }
 
 
@@ -127,6 +127,20 @@ def test_agents_share_the_cells_where_the_graphs_coincide(data, runs):
     cell = {(r["graph"], int(r["agents"])): r["cell"] for r in rows}
     assert cell[("directed-ring", 2)] == cell[("complete", 2)] == "complete_N2"
     assert cell[("directed-ring", 3)] == "directed-ring_N3"
+
+
+@needs_mnist
+def test_generalization_compares_fixed_and_range_trained_models(data, runs):
+    out = smoke("generalization", data, runs)
+    _, rows = read_csv(out / "results.csv")
+    by_model = {}
+    for r in rows:
+        by_model.setdefault(r["trained"], []).append((r["executed"], r["as_trained"]))
+    assert by_model["T=4..10"] == [(f"T={t}", "in range" if t <= 10 else "") for t in (4, 5, 6, 7, 8, 10, 12)]
+    assert by_model["N=3"] == [(f"N={n}", "yes" if n == 3 else "") for n in (1, 2, 3, 4, 5, 6, 8)]
+    assert set(by_model) == {"T=4", "T=4..10", "N=3", "N=1..6"}
+    ranged = json.loads((out / "cells" / "N1-6" / "result.json").read_text())["config"]
+    assert (ranged["agents_min"], ranged["agents"], ranged["horizon_min"]) == (1, 6, 0)
 
 
 # ----------------------------------------------------------------------------------- resume

@@ -12,6 +12,7 @@ from agents.net import DECISION_MODULES, PERCEPTION_MODULES
 from learner import checkpoint
 from learner.config import TrainConfig
 from learner.evaluate import evaluate
+from agents.graph import load_graph
 from learner.train import make_optimizer, prepare, stage_of, train, train_epoch
 
 TIMING = {"train_seconds", "images_per_s"}
@@ -139,3 +140,64 @@ def test_short_mnist_training_beats_chance_by_far(mnist_train, mnist_test, tmp_p
     print(f"short MNIST training: {cfg.epochs} epochs in {seconds:.1f} s, random-walk test accuracy {100 * ev.accuracy:.1f}%")
     assert len(run.test_set) == 1000 and len(run.train_set) == 3000
     assert ev.accuracy > 0.5
+
+
+# ------------------------------------------------------------------- --horizon-min, --agents-min
+
+
+def _record_rollouts(monkeypatch):
+    """Wrap learner.train.rollout to record each batch's (T, N, mix) as the trainer passes them."""
+    import learner.train as train_module
+
+    seen, real = [], train_module.rollout
+
+    def spy(net, images, poses0, mix, cfg, *args, **kwargs):
+        seen.append((cfg.horizon, poses0.shape[2], mix.clone()))
+        return real(net, images, poses0, mix, cfg, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "rollout", spy)
+    return seen
+
+
+def test_random_horizon_and_team_size_per_batch(make_images, tmp_path, monkeypatch):
+    """Each batch draws T from [horizon_min, horizon] and N from [agents_min, agents], with the
+    graph's mix matrix for that N; a seeded epoch draws the same sequence again."""
+    cfg = _tiny(out=str(tmp_path), agents=4, agents_min=1, horizon=6, horizon_min=2, batch_size=4, graph="ring")
+    run = prepare(cfg, make_images(96, seed=1), make_images(8, seed=2))
+    seen = _record_rollouts(monkeypatch)
+    train_epoch(run, make_optimizer(run.net, 1, cfg), 0, progress=False)
+    horizons, teams = {t for t, _, _ in seen}, {n for _, n, _ in seen}
+    assert len(seen) == 24 and horizons <= set(range(2, 7)) and teams <= {1, 2, 3, 4}
+    assert len(horizons) >= 4 and len(teams) == 4  # 24 draws cover the ranges
+    ring = {n: load_graph("ring", n, need_strong=n > 1).mix_matrix() for n in teams}
+    for _, n, mix in seen:
+        assert torch.equal(mix, ring[n])
+    first = [(t, n) for t, n, _ in seen]
+    seen.clear()
+    train_epoch(run, make_optimizer(run.net, 1, cfg), 0, progress=False)
+    assert [(t, n) for t, n, _ in seen] == first
+
+
+def test_fixed_horizon_and_team_draw_nothing(make_images, tmp_path, monkeypatch):
+    """horizon_min = agents_min = 0 (the default) leaves T, N and the random streams as they were."""
+    cfg = _tiny(out=str(tmp_path))
+    fixed = _tiny(out=str(tmp_path), horizon_min=cfg.horizon, agents_min=cfg.agents)  # a range of one value
+    rows = []
+    for c in (cfg, fixed):
+        run = prepare(c, make_images(40, seed=1), make_images(8, seed=2))
+        seen = _record_rollouts(monkeypatch)
+        rows.append(train_epoch(run, make_optimizer(run.net, 1, c), 0, progress=False)["train_loss"])
+        assert {(t, n) for t, n, _ in seen} == {(c.horizon, c.agents)}
+        monkeypatch.undo()
+    assert rows[0] == rows[1]
+
+
+def test_bad_ranges_and_graph_files_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="--horizon-min 9: must be 0"):
+        _tiny(horizon_min=9)
+    with pytest.raises(ValueError, match="--agents-min 3"):
+        _tiny(agents_min=3)
+    graph = tmp_path / "pair.txt"
+    graph.write_text("0 1\n1 0\n")
+    with pytest.raises(ValueError, match="--agents-min needs a built-in graph"):
+        prepare(_tiny(graph=str(graph), agents_min=1), None, None)

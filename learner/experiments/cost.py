@@ -33,7 +33,8 @@ def test_images(cfg: TrainConfig) -> int:
 
 def cell_seconds(cfg: TrainConfig, extra_evals: int = 0) -> float:
     """Estimated seconds of one training run of `cfg`, plus `extra_evals` test-set evaluations."""
-    steps = cfg.agents * cfg.horizon
+    # --agents-min / --horizon-min draw N and T per batch, independently and uniformly
+    steps = (cfg.agents + (cfg.agents_min or cfg.agents)) / 2 * (cfg.horizon + (cfg.horizon_min or cfg.horizon)) / 2
     walk = train_images(cfg) * cfg.rollouts_in(1) * steps * cfg.epochs_walk / WALK_AGENT_STEPS_PER_S
     policy = train_images(cfg) * cfg.rollouts_in(2) * steps * cfg.epochs_policy * POLICY_SLOWDOWN / WALK_AGENT_STEPS_PER_S
     evals = (EVAL_POLICIES_PER_EPOCH * cfg.epochs + extra_evals) * test_images(cfg) * steps / EVAL_AGENT_STEPS_PER_S

@@ -2,7 +2,9 @@
 with longer horizons T2, and a model trained with 3 agents executed with fewer or more.
 
 Every agent runs the same weights, so a trained swarm runs with any N by building the graph
-(mix matrix) for that N, and with any T by running more steps; nothing is retrained.
+(mix matrix) for that N, and with any T by running more steps; nothing is retrained. Beside each
+fixed-size model, one trained with T (or N) drawn per batch from a range (`--horizon-min`,
+`--agents-min`) runs the same tests: does training on a range buy a model for every size?
 """
 from __future__ import annotations
 
@@ -21,24 +23,32 @@ from learner.train import Run
 TITLE = "generalization: trained with T1 run with T2 > T1; trained with 3 agents run with 2 and 4"
 PAPER_ROLLOUTS = 30
 TRAIN_HORIZON = 4
-RUN_HORIZONS = (4, 5, 6, 7, 8, 10)
+HORIZON_RANGE = (4, 10)  # the range-trained model: T drawn per batch from 4..10
+RUN_HORIZONS = (4, 5, 6, 7, 8, 10, 12)
 TRAIN_AGENTS = 3
-RUN_AGENTS = (1, 2, 3, 4, 5, 6)
+AGENTS_RANGE = (1, 6)
+RUN_AGENTS = (1, 2, 3, 4, 5, 6, 8)
 HORIZON_CELL = dict(agents=2, graph="complete", window=4, horizon=TRAIN_HORIZON)
+HORIZON_RANGE_CELL = dict(HORIZON_CELL, horizon=HORIZON_RANGE[1], horizon_min=HORIZON_RANGE[0])
 AGENTS_CELL = dict(agents=TRAIN_AGENTS, graph="complete", window=4, horizon=4)
+AGENTS_RANGE_CELL = dict(AGENTS_CELL, agents=AGENTS_RANGE[1], agents_min=AGENTS_RANGE[0])
 POLICIES = (("uniform", "random_walk"), ("greedy", "policy"))
 
 
 @dataclass(frozen=True)
 class Quick(common.Quick):
-    """About 22 min on one core by cost.py: 2 cells × 60,000 images × (6 walk + 4 policy epochs)
-    × N_r=6 at N·T = 8 and 12, then 12 evaluations each on all 10,000 test images."""
+    """About 15 min on one core by cost.py, 25 in practice (N_r=1 runs about 1.8 times slower per
+    episode than the model says): 4 cells × 60,000 images × 6 walk epochs at N_r=1 and lr 3e-3, then 2 policy
+    epochs at N_r=4 (the sweep's recipe), at mean N·T = 8, 14, 12 and 14; then 7 evaluations each
+    on 5,000 test images."""
 
     epochs_walk: int = 6
-    epochs_policy: int = 4
-    rollouts: int = 6
+    epochs_policy: int = 2
+    rollouts: int = 4
+    rollouts_walk: int = 1
+    lr: float = 3e-3
     train_subset: int = 0
-    test_subset: int = 0
+    test_subset: int = 5000
 
 
 BUDGETS = {"smoke": common.Smoke(), "quick": Quick(), "paper": common.Paper()}
@@ -64,44 +74,55 @@ def measure_agents(run: Run, ctx: Context) -> dict:
 
 
 def cells(budget: common.Budget) -> list[Cell]:
-    horizon = common.cell_config(budget, PAPER_ROLLOUTS, **HORIZON_CELL)
-    agents = common.cell_config(budget, PAPER_ROLLOUTS, **AGENTS_CELL)
-    # the extra evaluations, in units of one evaluation at the cell's own N·T
-    extra_h = sum(2 * T / TRAIN_HORIZON for T in RUN_HORIZONS)
-    extra_n = sum(2 * n / TRAIN_AGENTS for n in RUN_AGENTS)
-    return [Cell(f"T{TRAIN_HORIZON}", horizon, measure=measure_horizons, estimate=cost.cell_seconds(horizon, round(extra_h))),
-            Cell(f"N{TRAIN_AGENTS}", agents, measure=measure_agents, estimate=cost.cell_seconds(agents, round(extra_n)))]
+    out = []
+    for name, settings, measure, extra in (
+        (f"T{TRAIN_HORIZON}", HORIZON_CELL, measure_horizons, sum(2 * T / TRAIN_HORIZON for T in RUN_HORIZONS)),
+        ("T{}-{}".format(*HORIZON_RANGE), HORIZON_RANGE_CELL, measure_horizons, sum(2 * T / 7 for T in RUN_HORIZONS)),
+        (f"N{TRAIN_AGENTS}", AGENTS_CELL, measure_agents, sum(2 * n / TRAIN_AGENTS for n in RUN_AGENTS)),
+        ("N{}-{}".format(*AGENTS_RANGE), AGENTS_RANGE_CELL, measure_agents, sum(2 * n / 3.5 for n in RUN_AGENTS)),
+    ):
+        cfg = common.cell_config(budget, PAPER_ROLLOUTS, **settings)
+        # extra evaluations, in units of one evaluation at the cell's own (mean) N·T
+        out.append(Cell(name, cfg, measure=measure, estimate=cost.cell_seconds(cfg, round(extra))))
+    return out
 
 
 def report(ctx: Context, results: dict[str, dict]) -> Report:
     rows = []
-    for test, cell, trained, values, unit in (("horizon", f"T{TRAIN_HORIZON}", TRAIN_HORIZON, RUN_HORIZONS, "T"),
-                                             ("agents", f"N{TRAIN_AGENTS}", TRAIN_AGENTS, RUN_AGENTS, "N")):
-        for v in values:
-            acc = results[cell]["runs"][str(v)]
-            rows.append({"test": test, "trained": f"{unit}={trained}", "executed": f"{unit}={v}", "value": v,
-                         "random_walk": common.percent(acc["random_walk"]), "policy": common.percent(acc["policy"]),
-                         "as_trained": "yes" if v == trained else ""})
+    tests = (("horizon", "T", RUN_HORIZONS, [(f"T{TRAIN_HORIZON}", (TRAIN_HORIZON, TRAIN_HORIZON)), ("T{}-{}".format(*HORIZON_RANGE), HORIZON_RANGE)]),
+             ("agents", "N", RUN_AGENTS, [(f"N{TRAIN_AGENTS}", (TRAIN_AGENTS, TRAIN_AGENTS)), ("N{}-{}".format(*AGENTS_RANGE), AGENTS_RANGE)]))
+    for test, unit, values, trained_cells in tests:
+        for cell, (low, high) in trained_cells:
+            trained = f"{unit}={low}" if low == high else f"{unit}={low}..{high}"
+            for v in values:
+                acc = results[cell]["runs"][str(v)]
+                rows.append({"test": test, "trained": trained, "executed": f"{unit}={v}", "value": v, "cell": cell,
+                             "random_walk": common.percent(acc["random_walk"]), "policy": common.percent(acc["policy"]),
+                             "as_trained": ("yes" if low == high else "in range") if low <= v <= high else ""})
     table = Table(
         columns=[("test", "test"), ("trained", "trained with"), ("executed", "executed with"), ("random_walk", "random walk (%)"),
                  ("policy", "policy, greedy (%)"), ("as_trained", "as trained")],
         rows=rows, title=TITLE,
         note=f"f=4, complete graph; horizon test N=2; agents test T=4; budget {ctx.budget.name}. Nothing is retrained: "
-             "the same weights run with the new T, or with the mix matrix of the complete graph on the new N.",
+             "the same weights run with the new T, or with the mix matrix of the complete graph on the new N. "
+             "A range (T=4..10) means T was drawn per training batch from it.",
     )
     plt = figures.pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
-    for ax, test, trained, xlabel in ((axes[0], "horizon", TRAIN_HORIZON, "T2 (horizon at execution)"),
-                                      (axes[1], "agents", TRAIN_AGENTS, "agents at execution")):
-        part = [r for r in rows if r["test"] == test]
-        for key, label, colour in (("random_walk", "random walk", "tab:blue"), ("policy", "policy (greedy)", "tab:red")):
-            ax.plot([r["value"] for r in part], [r[key] for r in part], "-", color=colour, marker="o", ms=3, label=label)
-        ax.axvline(trained, color="grey", ls=":", lw=1, label="as trained")
+    for ax, (test, unit, _, trained_cells), xlabel in zip(axes, tests, ("T2 (horizon at execution)", "agents at execution")):
+        for (cell, (low, high)), style in zip(trained_cells, ("-", "--")):
+            part = [r for r in rows if r["cell"] == cell]
+            trained = f"{unit}={low}" if low == high else f"{unit}={low}..{high}"
+            for key, label, colour in (("random_walk", "random walk", "tab:blue"), ("policy", "policy (greedy)", "tab:red")):
+                ax.plot([r["value"] for r in part], [r[key] for r in part], style, color=colour, marker="o", ms=3,
+                        label=f"{label}, trained {trained}")
+        fixed = trained_cells[0][1][0]
+        ax.axvline(fixed, color="grey", ls=":", lw=1)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("test accuracy (%)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    axes[0].set_title(f"trained with N=2, T={TRAIN_HORIZON}", fontsize=9)
-    axes[1].set_title(f"trained with N={TRAIN_AGENTS}, T=4", fontsize=9)
+    axes[0].set_title(f"N=2; trained with T={TRAIN_HORIZON} (dotted) or T drawn from {HORIZON_RANGE[0]}..{HORIZON_RANGE[1]}", fontsize=9)
+    axes[1].set_title(f"T=4; trained with N={TRAIN_AGENTS} (dotted) or N drawn from {AGENTS_RANGE[0]}..{AGENTS_RANGE[1]}", fontsize=9)
     fig.suptitle(f"generalization; budget {ctx.budget.name}", fontsize=9)
     return Report(table, [figures.save(fig, ctx.out / "generalization.png")])
