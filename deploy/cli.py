@@ -66,6 +66,10 @@ def _load_for_eval(args):
 
     net, ckpt = load_model(args.checkpoint)
     cfg = TrainConfig.from_dict(ckpt["config"])
+    # shared weights: the same checkpoint runs with another team size or horizon (docs/RESULTS.md,
+    # generalization); a model trained with --agents-min / --horizon-min is meant for exactly this
+    cfg.agents = args.agents or cfg.agents
+    cfg.horizon = args.horizon or cfg.horizon
     data_dir = args.data_dir or cfg.data_dir or None
     test = load_dataset(cfg.dataset, False, data_dir, download=args.download).subset(args.test_subset)
     graph = load_graph(args.graph or cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
@@ -126,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--download", action=argparse.BooleanOptionalAction, default=True,
                        help="download the dataset when it is missing (default: true)")
         q.add_argument("--graph", default="", help="override the checkpoint's communication graph")
+        q.add_argument("--agents", type=int, default=0, help="run with N agents (0 = the checkpoint's N)")
+        q.add_argument("--horizon", type=int, default=0, help="run with T observations (0 = the checkpoint's T)")
         q.add_argument("--seed", type=int, default=0, help="seed of random initial poses and sampled actions")
 
     p = sub.add_parser("eval", help="test accuracy of a checkpoint")

@@ -145,3 +145,24 @@ def test_the_installed_command_reports_errors_without_a_traceback(tmp_path):
     proc = subprocess.run([*cmd, "eval", str(path)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     _assert_user_error(proc.returncode, proc.stderr, str(path))
     assert proc.stdout == ""
+
+
+def test_eval_runs_a_checkpoint_with_another_team_size_and_horizon(trained, mnist_dir, monkeypatch, capsys):
+    """--agents / --horizon: the shared weights run with N=3 on the 3-agent graph and T=6."""
+    import learner.evaluate
+    from agents.graph import load_graph
+
+    calls, real = [], learner.evaluate.evaluate
+
+    def spy(net, images, labels, mix, wcfg, agents, *args, **kwargs):
+        calls.append((agents, wcfg.horizon, mix.clone()))
+        return real(net, images, labels, mix, wcfg, agents, *args, **kwargs)
+
+    monkeypatch.setattr(learner.evaluate, "evaluate", spy)
+    out, _, _ = trained
+    argv = ["eval", str(out / "last.pt"), "--test-subset", "20", "--data-dir", str(mnist_dir), "--policies", "greedy"]
+    assert main(argv) == 0 and main([*argv, "--agents", "3", "--horizon", "6"]) == 0
+    (n0, t0, mix0), (n1, t1, mix1) = calls
+    assert (n0, t0) == (2, 4) and torch.equal(mix0, load_graph("complete", 2).mix_matrix())  # the checkpoint's own
+    assert (n1, t1) == (3, 6) and torch.equal(mix1, load_graph("complete", 3).mix_matrix())
+    assert capsys.readouterr().out.count("on 20 images") == 2
