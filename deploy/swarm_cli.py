@@ -85,6 +85,9 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         defaults = TrainConfig()
         values = {k: v for k, v in vars(args).items() if v is not None}
         cfg = config_from_args(argparse.Namespace(**{**defaults.to_dict(), **values}))
+        if cfg.horizon_min or cfg.agents_min:
+            raise ValueError("--horizon-min/--agents-min: a swarm trains with its N agent processes and one T; "
+                             "train on a range with `maic train`, then run the checkpoint here with --eval")
     if args.agents is not None:
         cfg.agents = args.agents
     if args.graph is not None:

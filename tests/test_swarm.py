@@ -373,6 +373,14 @@ def test_graphs_that_are_not_strongly_connected_are_refused(tmp_path, capsys):
     assert "not strongly connected" in err and "started" not in err
 
 
+def test_range_training_is_refused_by_the_swarm(capsys):
+    from deploy.cli import main
+
+    assert main(["swarm", "--train", "--agents", "3", "--agents-min", "1"]) == 2  # refused before anything starts
+    err = capsys.readouterr().err
+    assert "maic: error: --horizon-min/--agents-min" in err and "maic train" in err and "started" not in err
+
+
 # ------------------------------------------------------------------------------------ faults
 
 
