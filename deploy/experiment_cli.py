@@ -24,6 +24,8 @@ def add_commands(sub, eval_flags=None) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0 = all cores)")
     p.add_argument("--jobs", type=int, default=1,
                    help="cells trained at once, each in its own process with --threads threads (2 on a 2-core machine)")
+    p.add_argument("--layout", default="",
+                   help="initial poses of every cell, a named layout of `maic train --layout` (default: inner; corners = the paper's)")
     p.add_argument("--data-dir", default="", help="dataset folder (default $MAIC_DATA_DIR or ~/.cache/maic/data)")
     p.add_argument("--estimate", action="store_true", help="print the estimated cost on one CPU core and exit")
     p.set_defaults(func=cmd_experiment)
@@ -40,16 +42,24 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         if not torch.cuda.is_available():
             raise ValueError(f"--device {args.device}: no CUDA device is available here")
     for name in names:
+        budget = args.budget
+        if args.layout:
+            from agents.world import LAYOUTS, parse_layout
+            from learner.experiments import get
+
+            if parse_layout(args.layout) is not None:  # raises on nonsense; explicit poses fix N
+                raise ValueError(f"--layout {args.layout!r}: experiments take a named layout ({', '.join(LAYOUTS)})")
+            budget = get(name).BUDGETS[args.budget].with_(layout=args.layout)
         if args.estimate:
-            seconds = estimate(name, args.budget)
+            seconds = estimate(name, budget)
             wall = f", about {cost.minutes(seconds / args.jobs)} with --jobs {args.jobs}" if args.jobs > 1 else ""
             print(f"{name}: {cost.minutes(seconds)} on one CPU core{wall} (budget {args.budget})")
             continue
         if args.out:
             out = Path(args.out) / name if args.name == "all" else Path(args.out)
         else:
-            out = default_out(name, args.budget)
-        outcome = run_experiment(name, args.budget, out, device=args.device, threads=args.threads, data_dir=args.data_dir,
+            out = default_out(name, args.budget + (f"-{args.layout}" if args.layout else ""))
+        outcome = run_experiment(name, budget, out, device=args.device, threads=args.threads, data_dir=args.data_dir,
                                  jobs=args.jobs)
         print(outcome.table[0])
         for figure in outcome.figures:

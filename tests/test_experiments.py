@@ -267,3 +267,22 @@ def test_the_cnn_resumes_exactly(data, tmp_path):
     resumed = cnn.fit(train, test, parts, epochs=2)
     assert resumed["epochs"] == 2 and resumed["accuracy"] == whole["accuracy"]
     assert 0.0 < resumed["test_seen_fraction"] < 0.1  # 2 agents × 4 windows of 2×2 pixels: at most 32 of 784
+
+
+@needs_mnist
+def test_layout_flag_sets_every_cells_starts(tmp_path, capsys, monkeypatch):
+    """--layout corners: every cell trains from the paper's corner starts, in its own run folder."""
+    from deploy.cli import main
+
+    monkeypatch.setenv("MAIC_DATA_DIR", DATA)
+    monkeypatch.chdir(tmp_path)
+    assert main(["experiment", "communication", "--budget", "smoke", "--layout", "corners"]) == 0
+    out = tmp_path / "runs" / "experiments" / "communication-smoke-corners"
+    assert capsys.readouterr().out.strip() == str(Path("runs/experiments/communication-smoke-corners/results.md"))
+    for cell in ("with_messages", "without_messages"):
+        assert json.loads((out / "cells" / cell / "result.json").read_text())["config"]["layout"] == "corners"
+    assert json.loads((out / "experiment.json").read_text())["budget"]["layout"] == "corners"
+    assert main(["experiment", "communication", "--budget", "smoke", "--layout", "0,0;1,1"]) == 2
+    assert "experiments take a named layout" in capsys.readouterr().err
+    assert main(["experiment", "communication", "--budget", "smoke", "--layout", "nowhere"]) == 2
+    assert "neither one of inner" in capsys.readouterr().err

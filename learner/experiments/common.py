@@ -33,6 +33,7 @@ class Budget:
     rollouts: int = 0  # N_r in both stages; 0 = the value the paper uses for this experiment
     rollouts_walk: int = 0  # N_r in stage 1 only (0 = rollouts): random walks gain more from distinct images
     lr: float = 0.0  # Adam learning rate of stage 1 (0 = recommended()'s)
+    layout: str = ""  # initial poses ("" = recommended()'s inner; "corners" = the paper's figures)
     train_subset: int = 0  # first K training images (0 = all 60,000)
     test_subset: int = 0  # first K test images (0 = all 10,000)
     batch_size: int = 64
@@ -119,6 +120,8 @@ def cell_config(budget: Budget, paper_rollouts: int, **settings: Any) -> TrainCo
         sizes.update(rollouts=budget.rollouts_walk, rollouts_policy=budget.rollouts_for(paper_rollouts))
     if budget.lr:
         sizes.update(lr=budget.lr)
+    if budget.layout:
+        sizes.update(layout=budget.layout)
     sizes.update(settings)
     return recommended(**sizes)
 
