@@ -363,10 +363,14 @@ def check_graph(g: Graph, agents: int | None = None, need_strong: bool = True) -
     return g
 
 
+def is_builtin(spec: str) -> bool:
+    """Whether `spec` names a built-in graph (built for any N), not a graph file (one fixed N)."""
+    return spec.partition(":")[0] in BUILTINS
+
+
 def load_graph(spec: str, agents: int | None = None, need_strong: bool = True) -> Graph:
     """A built-in spec ("ring", "random:p=0.5,seed=3") or a graph file, validated for `agents`."""
-    name = spec.partition(":")[0]
-    if name in BUILTINS:
+    if is_builtin(spec):
         parsed, params = _parse_builtin(spec)
         if agents is None:
             raise _fail(spec, "a built-in graph needs the number of agents (--agents)")

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from agents import world
 from agents.data import ImageSet, load_dataset
-from agents.graph import BUILTINS, Graph, load_graph
+from agents.graph import BUILTINS, Graph, is_builtin, load_graph
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
 from learner.config import TrainConfig
@@ -55,7 +55,7 @@ def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: Image
     """Data, graph and a freshly initialised network (seeded) for `cfg`."""
     set_threads(cfg.threads)
     graph = load_graph(cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
-    if cfg.agents_min and cfg.graph.partition(":")[0] not in BUILTINS:
+    if cfg.agents_min and not is_builtin(cfg.graph):
         raise ValueError(f"--agents-min needs a built-in graph (one of {', '.join(sorted(BUILTINS))}); "
                          f"the graph file {cfg.graph} has a fixed number of agents")
     if train_set is None:
@@ -221,8 +221,11 @@ def train(
     return path
 
 
+def span(low: int, high: int) -> str:
+    """"4..10" for a range trained with --horizon-min / --agents-min, "4" for a fixed value (low 0 or high)."""
+    return f"{low}..{high}" if low and low < high else f"{high}"
+
+
 def describe(cfg: TrainConfig) -> str:
-    n = f"{cfg.agents_min}..{cfg.agents}" if cfg.agents_min and cfg.agents_min < cfg.agents else f"{cfg.agents}"
-    t = f"{cfg.horizon_min}..{cfg.horizon}" if cfg.horizon_min and cfg.horizon_min < cfg.horizon else f"{cfg.horizon}"
-    return (f"N={n} f={cfg.window} T={t} N_r={cfg.rollouts} graph={cfg.graph} "
+    return (f"N={span(cfg.agents_min, cfg.agents)} f={cfg.window} T={span(cfg.horizon_min, cfg.horizon)} N_r={cfg.rollouts} graph={cfg.graph} "
             f"layout={cfg.layout} reward={cfg.reward}")

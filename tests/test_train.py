@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from agents.graph import load_graph
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES
 from learner import checkpoint
 from learner.config import TrainConfig
 from learner.evaluate import evaluate
-from agents.graph import load_graph
 from learner.train import make_optimizer, prepare, stage_of, train, train_epoch
 
 TIMING = {"train_seconds", "images_per_s"}

@@ -18,7 +18,7 @@ from learner.evaluate import evaluate
 from learner.experiments import common, cost, figures
 from learner.experiments.runner import Cell, Context, Report
 from learner.experiments.table import Table
-from learner.train import Run
+from learner.train import Run, span
 
 TITLE = "generalization: trained with T1 run with T2 > T1; trained with 3 agents run with 2 and 4"
 PAPER_ROLLOUTS = 30
@@ -73,31 +73,36 @@ def measure_agents(run: Run, ctx: Context) -> dict:
                      for n in RUN_AGENTS}}
 
 
+# test -> (unit, executed values, measure, [(cell, settings, trained range)]); the first model of
+# each test is the fixed-size one, the second the range-trained one
+TESTS = {
+    "horizon": ("T", RUN_HORIZONS, measure_horizons, [(f"T{TRAIN_HORIZON}", HORIZON_CELL, (TRAIN_HORIZON, TRAIN_HORIZON)),
+                                                      ("T{}-{}".format(*HORIZON_RANGE), HORIZON_RANGE_CELL, HORIZON_RANGE)]),
+    "agents": ("N", RUN_AGENTS, measure_agents, [(f"N{TRAIN_AGENTS}", AGENTS_CELL, (TRAIN_AGENTS, TRAIN_AGENTS)),
+                                                 ("N{}-{}".format(*AGENTS_RANGE), AGENTS_RANGE_CELL, AGENTS_RANGE)]),
+}
+
+
 def cells(budget: common.Budget) -> list[Cell]:
     out = []
-    for name, settings, measure, extra in (
-        (f"T{TRAIN_HORIZON}", HORIZON_CELL, measure_horizons, sum(2 * T / TRAIN_HORIZON for T in RUN_HORIZONS)),
-        ("T{}-{}".format(*HORIZON_RANGE), HORIZON_RANGE_CELL, measure_horizons, sum(2 * T / 7 for T in RUN_HORIZONS)),
-        (f"N{TRAIN_AGENTS}", AGENTS_CELL, measure_agents, sum(2 * n / TRAIN_AGENTS for n in RUN_AGENTS)),
-        ("N{}-{}".format(*AGENTS_RANGE), AGENTS_RANGE_CELL, measure_agents, sum(2 * n / 3.5 for n in RUN_AGENTS)),
-    ):
-        cfg = common.cell_config(budget, PAPER_ROLLOUTS, **settings)
-        # extra evaluations, in units of one evaluation at the cell's own (mean) N·T
-        out.append(Cell(name, cfg, measure=measure, estimate=cost.cell_seconds(cfg, round(extra))))
+    for _, values, measure, models in TESTS.values():
+        for name, settings, (low, high) in models:
+            cfg = common.cell_config(budget, PAPER_ROLLOUTS, **settings)
+            # the extra evaluations, in units of one evaluation at the cell's own (mean) N·T
+            extra = sum(2 * v / ((low + high) / 2) for v in values)
+            out.append(Cell(name, cfg, measure=measure, estimate=cost.cell_seconds(cfg, round(extra))))
     return out
 
 
 def report(ctx: Context, results: dict[str, dict]) -> Report:
     rows = []
-    tests = (("horizon", "T", RUN_HORIZONS, [(f"T{TRAIN_HORIZON}", (TRAIN_HORIZON, TRAIN_HORIZON)), ("T{}-{}".format(*HORIZON_RANGE), HORIZON_RANGE)]),
-             ("agents", "N", RUN_AGENTS, [(f"N{TRAIN_AGENTS}", (TRAIN_AGENTS, TRAIN_AGENTS)), ("N{}-{}".format(*AGENTS_RANGE), AGENTS_RANGE)]))
-    for test, unit, values, trained_cells in tests:
-        for cell, (low, high) in trained_cells:
-            trained = f"{unit}={low}" if low == high else f"{unit}={low}..{high}"
+    for test, (unit, values, _, models) in TESTS.items():
+        for cell, _, (low, high) in models:
             for v in values:
                 acc = results[cell]["runs"][str(v)]
-                rows.append({"test": test, "trained": trained, "executed": f"{unit}={v}", "value": v, "cell": cell,
-                             "random_walk": common.percent(acc["random_walk"]), "policy": common.percent(acc["policy"]),
+                rows.append({"test": test, "trained": f"{unit}={span(low, high)}", "executed": f"{unit}={v}", "value": v,
+                             "cell": cell, "random_walk": common.percent(acc["random_walk"]),
+                             "policy": common.percent(acc["policy"]),
                              "as_trained": ("yes" if low == high else "in range") if low <= v <= high else ""})
     table = Table(
         columns=[("test", "test"), ("trained", "trained with"), ("executed", "executed with"), ("random_walk", "random walk (%)"),
@@ -109,20 +114,18 @@ def report(ctx: Context, results: dict[str, dict]) -> Report:
     )
     plt = figures.pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
-    for ax, (test, unit, _, trained_cells), xlabel in zip(axes, tests, ("T2 (horizon at execution)", "agents at execution")):
-        for (cell, (low, high)), style in zip(trained_cells, ("-", "--")):
+    for ax, (_, _, _, models), xlabel in zip(axes, TESTS.values(), ("T2 (horizon at execution)", "agents at execution")):
+        for (cell, _, _), style in zip(models, ("-", "--")):
             part = [r for r in rows if r["cell"] == cell]
-            trained = f"{unit}={low}" if low == high else f"{unit}={low}..{high}"
             for key, label, colour in (("random_walk", "random walk", "tab:blue"), ("policy", "policy (greedy)", "tab:red")):
                 ax.plot([r["value"] for r in part], [r[key] for r in part], style, color=colour, marker="o", ms=3,
-                        label=f"{label}, trained {trained}")
-        fixed = trained_cells[0][1][0]
-        ax.axvline(fixed, color="grey", ls=":", lw=1)
+                        label=f"{label}, trained {part[0]['trained']}")
+        ax.axvline(models[0][2][0], color="grey", ls=":", lw=1)  # the fixed-size model's T or N
         ax.set_xlabel(xlabel)
         ax.set_ylabel("test accuracy (%)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    axes[0].set_title(f"N=2; trained with T={TRAIN_HORIZON} (dotted) or T drawn from {HORIZON_RANGE[0]}..{HORIZON_RANGE[1]}", fontsize=9)
-    axes[1].set_title(f"T=4; trained with N={TRAIN_AGENTS} (dotted) or N drawn from {AGENTS_RANGE[0]}..{AGENTS_RANGE[1]}", fontsize=9)
+    axes[0].set_title(f"N=2; trained with T={TRAIN_HORIZON} (dotted line) or T drawn from {span(*HORIZON_RANGE)}", fontsize=9)
+    axes[1].set_title(f"T=4; trained with N={TRAIN_AGENTS} (dotted line) or N drawn from {span(*AGENTS_RANGE)}", fontsize=9)
     fig.suptitle(f"generalization; budget {ctx.budget.name}", fontsize=9)
     return Report(table, [figures.save(fig, ctx.out / "generalization.png")])

@@ -12,12 +12,12 @@ result.json back and writes the report, exactly as a rerun would.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import platform
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-import multiprocessing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
