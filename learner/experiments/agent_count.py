@@ -21,7 +21,7 @@ PAPER_ROLLOUTS = 25
 
 @dataclass(frozen=True)
 class Quick(common.Quick):
-    """About 24 min on one core by cost.py (N_r=1 runs about 1.8 times slower per episode than
+    """About 20 min on one core by cost.py (N_r=1 runs about 1.8 times slower per episode than
     the model says): 10 cells (Σ N = 39 agents) × 45,000 images × 4 walk epochs at N_r=1 and lr
     3e-3, then 1 policy epoch at N_r=4, T=4, 5,000 test images. Sized like the sweep's quick
     budget, for the same reason: many cells, few updates each (docs/EXPERIMENTS.md). The first

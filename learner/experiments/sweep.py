@@ -22,7 +22,7 @@ PAPER_ROLLOUTS = 30
 
 @dataclass(frozen=True)
 class Quick(common.Quick):
-    """About 30 min on one core by cost.py (at 1,500 images/s for f=4, T=7, N=2, N_r=4; N_r=1 runs
+    """About 26 min on one core by cost.py (at 1,500 images/s for f=4, T=7, N=2, N_r=4; N_r=1 runs
     about 1.8 times slower per episode than that model says): 20 cells × 48,000 images × 4 walk
     epochs at N_r=1 and lr 3e-3, then 1 policy epoch at N_r=4 (T=1: walk only); 5,000 test images.
 
