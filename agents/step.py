@@ -91,6 +91,26 @@ def step(
     return StepOut(AgentState(h, c, hd, cd), net.message(h) if send else None, logits)
 
 
+CHOICES = ("sample", "greedy", "replay")
+
+
+def choose(logits: torch.Tensor, how: str, generator: torch.Generator | None = None,
+           recorded: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action, log π(action)) per row from the policy's logits (rows, actions): drawn from π
+    ("sample"), its argmax ("greedy") or the `recorded` one ("replay", the learner's). The action
+    never carries a gradient; log π does, for the policy-gradient term."""
+    logp_all = torch.log_softmax(logits, dim=1)
+    if how == "sample":
+        a = torch.multinomial(logp_all.detach().exp(), 1, generator=generator).squeeze(1)
+    elif how == "greedy":
+        a = logp_all.detach().argmax(dim=1)
+    elif how == "replay" and recorded is not None:
+        a = recorded
+    else:
+        raise ValueError(f"choose: {how!r} (with recorded={'given' if recorded is not None else 'None'}); one of {CHOICES}")
+    return a, logp_all.gather(1, a[:, None]).squeeze(1)
+
+
 def predict(net: AgentNet, state: AgentState) -> torch.Tensor:
     """q_i = predict(c_i(T)): each agent's class scores (rows, M), before consensus."""
     return net.predict(state.c)

@@ -8,7 +8,7 @@ import torch
 
 from agents.config import WorldConfig
 from agents.net import AgentNet
-from learner.evaluate import eval_poses
+from learner.evaluate import eval_setup
 from learner.rollout import rollout
 
 COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:cyan", "tab:pink", "tab:olive")
@@ -42,8 +42,7 @@ def show(
     from matplotlib.patches import Rectangle
 
     count, channels, H, W = images.shape
-    poses0 = eval_poses(cfg, count, agents, H, W, seed)
-    gen = torch.Generator().manual_seed(seed + 1)
+    poses0, gen = eval_setup(cfg, images, agents, seed)
     out = rollout(net, images, poses0[:, None], mix, cfg, policy, generator=gen, communicate=communicate)
     pred = out.q_bar[:, 0].argmax(-1)
     poses = out.poses[:, :, 0]  # (T, count, N, 2)

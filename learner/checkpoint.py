@@ -12,8 +12,9 @@ from typing import Any
 
 import torch
 
-from agents.config import ModelConfig
+from agents.config import DictConfig, ModelConfig
 from agents.net import AgentNet
+from learner import metrics
 
 FORMAT = "maic-checkpoint"
 VERSION = 1
@@ -45,6 +46,58 @@ def load(path: str | os.PathLike) -> dict[str, Any]:
     if data.get("version") != VERSION:
         raise CheckpointError(f"{path}: checkpoint version {data.get('version')} (this maic reads {VERSION})")
     return data
+
+
+def payload(
+    config: DictConfig,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None,
+    epoch: int,
+    row: dict[str, Any],
+    stage: int | None = None,
+    version: int | None = None,
+    rng: bool = True,
+    **extra: Any,
+) -> dict[str, Any]:
+    """What every maic checkpoint holds: the run's config, the weights (with their ModelConfig when
+    the model has one, so `load_model` rebuilds it), the optimizer, the epoch and the metrics row.
+
+    `stage` and `version` (the weights version) are the trainer's and the swarm learner's; `rng`
+    stores torch's global RNG so that a resumed run draws what the uninterrupted one would have;
+    `extra` holds a driver's own bookkeeping (the swarm learner's `swarm`).
+    """
+    out: dict[str, Any] = {"config": config.to_dict()}
+    model_cfg = getattr(model, "cfg", None)
+    if isinstance(model_cfg, DictConfig):
+        out["model_config"] = model_cfg.to_dict()
+    out["model"] = model.state_dict()
+    out["optimizer"] = optimizer.state_dict() if optimizer is not None else {}
+    if stage is not None:
+        out["stage"] = stage
+    out["epoch"] = epoch
+    if version is not None:
+        out["weights_version"] = version
+    if rng:
+        out["torch_rng"] = torch.get_rng_state()
+    out["metrics"] = row
+    out.update(extra)
+    return out
+
+
+def restore(state: dict[str, Any], model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None,
+            log: str | os.PathLike | None = None) -> int:
+    """Continue from checkpoint `state`: its weights into `model`, its optimizer state into
+    `optimizer` (pass None where the optimizer changed, e.g. a new stage), torch's RNG where it was
+    saved, metrics rows past its epoch cut from `log`. Returns the number of epochs done."""
+    model.load_state_dict(state["model"])
+    if "torch_rng" in state:
+        torch.set_rng_state(state["torch_rng"])
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+    epochs = int(state["epoch"])
+    if log is not None:
+        metrics.truncate(log, epochs)
+    return epochs
 
 
 def load_model(path: str | os.PathLike) -> tuple[AgentNet, dict[str, Any]]:

@@ -26,6 +26,18 @@ def eval_poses(cfg: WorldConfig, count: int, agents: int, height: int, width: in
     return world.initial_poses(cfg.layout, count, agents, height, width, cfg.window, gen)
 
 
+def action_generator(seed: int, device: torch.device | str = "cpu") -> torch.Generator:
+    """The generator of an evaluation's sampled or random-walk actions: seeded apart from the poses'."""
+    return torch.Generator(device=device).manual_seed(seed + 1)
+
+
+def eval_setup(cfg: WorldConfig, images: torch.Tensor, agents: int, seed: int) -> tuple[torch.Tensor, torch.Generator]:
+    """(initial poses (K, N, 2), action generator) of an evaluation of `images` (K, C, H, W) with
+    `seed`: what evaluate() uses, so a figure or an experiment sees the episodes it scored."""
+    _, _, H, W = images.shape
+    return eval_poses(cfg, len(images), agents, H, W, seed), action_generator(seed, images.device)
+
+
 @torch.no_grad()
 def evaluate(
     net: AgentNet,
@@ -41,10 +53,10 @@ def evaluate(
     poses0: torch.Tensor | None = None,
 ) -> Evaluation:
     """Accuracy of argmax q̄ over `images`; `seed` fixes random initial poses and sampled actions."""
-    _, _, H, W = images.shape
     if poses0 is None:
-        poses0 = eval_poses(cfg, len(images), agents, H, W, seed)
-    gen = torch.Generator(device=images.device).manual_seed(seed + 1)
+        poses0, gen = eval_setup(cfg, images, agents, seed)
+    else:
+        gen = action_generator(seed, images.device)
     was_training = net.training
     net.eval()
     predicted = []

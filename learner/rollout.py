@@ -138,14 +138,8 @@ def rollout(
         if last:
             break
         if decide:
-            logp_all = torch.log_softmax(out.logits, dim=1)
-            if policy == "sample":
-                a = torch.multinomial(logp_all.detach().exp(), 1, generator=generator).squeeze(1)
-            elif policy == "greedy":
-                a = logp_all.detach().argmax(dim=1)
-            else:
-                a = actions[t].reshape(rows)
-            log_prob = log_prob + logp_all.gather(1, a[:, None]).squeeze(1)
+            a, logp = agent_step.choose(out.logits, policy, generator, actions[t].reshape(rows) if known else None)
+            log_prob = log_prob + logp
         else:
             a = actions[t].reshape(rows)
         taken.append(a)

@@ -32,7 +32,8 @@ from bus.mailbox import Mailbox
 from bus.session import close_session, open_session
 from learner import checkpoint, replay
 from learner.config import TrainConfig
-from learner.train import make_optimizer, stage_of
+from learner.schedule import stage_of
+from learner.train import make_optimizer
 
 log = logging.getLogger("maic.learner")
 

@@ -15,7 +15,6 @@ from typing import Any, Callable
 import torch
 from tqdm import tqdm
 
-from agents import world
 from agents.data import ImageSet, load_dataset
 from agents.graph import BUILTINS, Graph, is_builtin, load_graph
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
@@ -24,6 +23,7 @@ from learner.config import TrainConfig
 from learner.evaluate import EVAL_POLICIES, evaluate
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import rollout
+from learner.schedule import epoch_batches, epoch_generator, stage_of
 
 
 @dataclass
@@ -69,11 +69,6 @@ def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: Image
     return Run(cfg, train_set, test_set, graph, graph.mix_matrix().to(cfg.device), net)
 
 
-def stage_of(cfg: TrainConfig, epoch: int) -> int:
-    """Stage (1 or 2) of 0-based epoch `epoch`."""
-    return 1 if epoch < cfg.epochs_walk else 2
-
-
 def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.Optimizer:
     """Adam over the stage's modules; the others are frozen (requires_grad off)."""
     trained = PERCEPTION_MODULES if stage == 1 else DECISION_MODULES
@@ -83,40 +78,23 @@ def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.O
     return torch.optim.Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy, fused=True)
 
 
-def epoch_generator(cfg: TrainConfig, epoch: int, device: str = "cpu") -> torch.Generator:
-    return torch.Generator(device=device).manual_seed(cfg.seed * 1_000_003 + epoch)
-
-
-def draw(low: int, high: int, gen: torch.Generator) -> int:
-    """Uniform in [low, high]; `high` itself when low is 0 (fixed), without touching `gen`."""
-    if not low or low == high:
-        return high
-    return int(torch.randint(low, high + 1, (1,), generator=gen))
-
-
 def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True) -> dict[str, float]:
     cfg, net = run.cfg, run.net
     stage = stage_of(cfg, epoch)
     gen = epoch_generator(cfg, epoch, cfg.device)  # actions, on the model's device
-    pose_gen = epoch_generator(cfg, epoch)  # initial poses are drawn on the CPU
     wcfg = cfg.world_config()
     images, labels = run.train_set.images, run.train_set.labels
     _, _, H, W = images.shape
-    order = torch.randperm(len(labels), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
-    policy = "uniform" if stage == 1 else "sample"
     net.train()
     totals = {"loss": 0.0, "reward": 0.0, "correct": 0.0, "seen": 0}
     start = time.perf_counter()
-    bar = tqdm(total=len(order), desc=f"epoch {epoch + 1}/{cfg.epochs} stage {stage}", unit="img", disable=not progress, leave=False)
-    for first in range(0, len(order), cfg.batch_size):
-        idx = order[first : first + cfg.batch_size]
+    bar = tqdm(total=len(labels), desc=f"epoch {epoch + 1}/{cfg.epochs} stage {stage}", unit="img", disable=not progress, leave=False)
+    for batch in epoch_batches(cfg, epoch, len(labels), H, W):
+        idx, B = batch.image_ids, len(batch.image_ids)
         imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
-        B, R = len(idx), cfg.rollouts_in(stage)
         # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
-        T, N = draw(cfg.horizon_min, cfg.horizon, pose_gen), draw(cfg.agents_min, cfg.agents, pose_gen)
-        p0 = world.initial_poses(wcfg.layout, B * R, N, H, W, cfg.window, pose_gen)
-        out = rollout(net, imgs, p0.view(B, R, N, 2).to(cfg.device), run.mix_for(N),
-                      wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), policy,
+        out = rollout(net, imgs, batch.poses0.to(cfg.device), run.mix_for(batch.agents),
+                      wcfg if batch.horizon == wcfg.horizon else replace(wcfg, horizon=batch.horizon), batch.policy,
                       generator=gen, communicate=cfg.communicate)
         r = reward(out.q_bar, labs, cfg.reward)
         loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
@@ -152,20 +130,6 @@ def evaluate_all(run: Run, policies: tuple[str, ...] = EVAL_POLICIES) -> dict[st
     return out
 
 
-def checkpoint_payload(run: Run, opt: torch.optim.Optimizer, epochs_done: int, row: dict[str, Any]) -> dict[str, Any]:
-    return {
-        "config": run.cfg.to_dict(),
-        "model_config": run.net.cfg.to_dict(),
-        "model": run.net.state_dict(),
-        "optimizer": opt.state_dict(),
-        "stage": stage_of(run.cfg, epochs_done - 1),
-        "epoch": epochs_done,
-        "weights_version": epochs_done,
-        "torch_rng": torch.get_rng_state(),
-        "metrics": row,
-    }
-
-
 def train(
     cfg: TrainConfig,
     resume: bool = False,
@@ -189,7 +153,6 @@ def train(
         saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
         cfg = saved
         start_epoch = int(state["epoch"])
-        metrics.truncate(log, start_epoch)
     elif log.exists():
         log.unlink()
     if run is None:
@@ -197,11 +160,8 @@ def train(
     else:
         run.cfg = cfg
     opt = make_optimizer(run.net, stage_of(cfg, start_epoch), cfg)
-    if state is not None:
-        run.net.load_state_dict(state["model"])
-        torch.set_rng_state(state["torch_rng"])
-        if state["stage"] == stage_of(cfg, start_epoch):
-            opt.load_state_dict(state["optimizer"])
+    if state is not None:  # the optimizer state only fits the stage it was saved in
+        checkpoint.restore(state, run.net, opt if state["stage"] == stage_of(cfg, start_epoch) else None, log)
     path = last
     for epoch in range(start_epoch, cfg.epochs):
         stage = stage_of(cfg, epoch)
@@ -211,7 +171,7 @@ def train(
         row.update(train_epoch(run, opt, epoch, cfg.progress))
         row.update(evaluate_all(run))
         metrics.append(log, row)
-        payload = checkpoint_payload(run, opt, epoch + 1, row)
+        payload = checkpoint.payload(cfg, run.net, opt, epoch + 1, row, stage=stage, version=epoch + 1)
         checkpoint.save(out / f"epoch{epoch + 1:03d}.pt", payload)
         path = checkpoint.save(last, payload)
         if plot:

@@ -13,7 +13,8 @@ from agents.net import DECISION_MODULES, PERCEPTION_MODULES
 from learner import checkpoint
 from learner.config import TrainConfig
 from learner.evaluate import evaluate
-from learner.train import make_optimizer, prepare, stage_of, train, train_epoch
+from learner.schedule import stage_of
+from learner.train import make_optimizer, prepare, train, train_epoch
 
 TIMING = {"train_seconds", "images_per_s"}
 

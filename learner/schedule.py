@@ -1,0 +1,90 @@
+"""The training schedule: which images, initial poses, stage, policy and rollouts every batch gets.
+
+One place for it, because three drivers must agree on it exactly: the vectorized trainer
+(learner/train.py), the world process of a swarm (learner/world_node.py) and the CNN baseline
+(deploy/experiments/cnn.py). Epoch e's randomness comes from generators seeded by (seed, e) alone,
+so `--resume` continues exactly as an uninterrupted run, and a swarm trains on the very batches
+`maic train` would.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator
+
+import torch
+
+from agents import world
+from learner.config import TrainConfig
+
+
+def order_seed(seed: int, epoch: int) -> int:
+    """Seed of epoch `epoch`'s shuffle of the training set."""
+    return seed * 7919 + epoch
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    """Seed of epoch `epoch`'s draws: initial poses, T and N per batch (CPU) and actions (model device)."""
+    return seed * 1_000_003 + epoch
+
+
+def epoch_generator(cfg: TrainConfig, epoch: int, device: str = "cpu") -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(epoch_seed(cfg.seed, epoch))
+
+
+def epoch_order(cfg: TrainConfig, epoch: int, count: int) -> torch.Tensor:
+    """The order in which epoch `epoch` visits `count` training images."""
+    return torch.randperm(count, generator=torch.Generator().manual_seed(order_seed(cfg.seed, epoch)))
+
+
+def stage_of(cfg: TrainConfig, epoch: int) -> int:
+    """Stage (1 random walks, 2 policy) of 0-based epoch `epoch`."""
+    return 1 if epoch < cfg.epochs_walk else 2
+
+
+def policy_of(stage: int) -> str:
+    """Stage 1 walks at random (uniform actions); stage 2 samples the policy it trains."""
+    return "uniform" if stage == 1 else "sample"
+
+
+def draw(low: int, high: int, gen: torch.Generator) -> int:
+    """Uniform in [low, high]; `high` itself when low is 0 (fixed), without touching `gen`."""
+    if not low or low == high:
+        return high
+    return int(torch.randint(low, high + 1, (1,), generator=gen))
+
+
+@dataclass(frozen=True)
+class Batch:
+    epoch: int
+    stage: int
+    policy: str  # "uniform" or "sample"
+    image_ids: torch.Tensor  # (B,) indices into the training set
+    poses0: torch.Tensor  # (B, R, N, 2) long, on the CPU
+    horizon: int  # T of this batch (drawn per batch with --horizon-min)
+
+    @property
+    def rollouts(self) -> int:
+        return self.poses0.shape[1]
+
+    @property
+    def agents(self) -> int:
+        return self.poses0.shape[2]
+
+
+def epoch_batches(cfg: TrainConfig, epoch: int, count: int, height: int, width: int) -> Iterator[Batch]:
+    """Epoch `epoch`'s batches over a training set of `count` images of height × width.
+
+    Per batch the CPU generator draws, in this order, T (--horizon-min), N (--agents-min) and the
+    initial poses of B·R episodes; with fixed T and N only the poses touch it.
+    """
+    stage = stage_of(cfg, epoch)
+    policy = policy_of(stage)
+    rollouts = cfg.rollouts_in(stage)
+    gen = epoch_generator(cfg, epoch)
+    order = epoch_order(cfg, epoch, count)
+    for first in range(0, count, cfg.batch_size):
+        idx = order[first : first + cfg.batch_size]
+        B = len(idx)
+        T, N = draw(cfg.horizon_min, cfg.horizon, gen), draw(cfg.agents_min, cfg.agents, gen)
+        p0 = world.initial_poses(cfg.layout, B * rollouts, N, height, width, cfg.window, gen)
+        yield Batch(epoch, stage, policy, idx, p0.view(B, rollouts, N, 2), T)
