@@ -115,6 +115,13 @@ class Graph:
         """Every agent's information can reach every other agent (needed for consensus)."""
         return nx.is_strongly_connected(self.to_networkx())
 
+    def diameter(self) -> int:
+        """The longest shortest directed path (0 for one agent): consensus needs that many rounds
+        before every agent can have heard of every other. GraphError when not strongly connected."""
+        if not self.is_strongly_connected():
+            raise _fail(self.source, _unreachable(self))
+        return nx.diameter(self.to_networkx())
+
     def mix_matrix(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """(n, n) averaging matrix: row i is 1/in_degree(i) at i's in-neighbours, so d̄ = W @ d."""
         w = torch.zeros(self.n, self.n, dtype=dtype)

@@ -1,6 +1,6 @@
 """Rounds of ratio consensus to reach tol on complete / ring / directed-ring graphs (docs/CONSENSUS.md).
 
-    /work/venv/bin/python benchmarks/consensus_rounds.py [--tol 1e-6] [--seed 0]
+    python benchmarks/consensus_rounds.py [--tol 1e-6] [--seed 0]
 
 One JSON line per (graph, n):
   stop_rounds       rounds ratio_consensus runs with the default window D = n (stopping rule)
@@ -17,27 +17,19 @@ import sys
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]  # the all-nodes reference form lives with the tests
 
-from agents.consensus import diameter, mixing_matrix, ratio_consensus  # noqa: E402
+from agents.graph import Graph, builtin_graph  # noqa: E402
+from consensus_reference import mixing_matrix, ratio_consensus  # noqa: E402
 
-
-def complete(n):
-    return [(i, j) for i in range(n) for j in range(n) if i != j]
-
-
-def ring(n):
-    return sorted({(i, (i + 1) % n) for i in range(n)} | {((i + 1) % n, i) for i in range(n)})
+GRAPHS = (("complete", "complete"), ("ring", "ring"), ("directed_ring", "directed-ring"))  # (printed, built-in)
 
 
-def directed_ring(n):
-    return sorted({(i, (i + 1) % n) for i in range(n)})
-
-
-def exact_rounds(q: torch.Tensor, n: int, edges, tol: float, cap: int = 100_000) -> int:
-    w = mixing_matrix(n, edges, q.dtype)
+def exact_rounds(q: torch.Tensor, graph: Graph, tol: float, cap: int = 100_000) -> int:
+    w = mixing_matrix(graph, q.dtype)
     mean = q.mean(0)
-    y, z = q.reshape(n, -1), torch.ones(n, 1, dtype=q.dtype)
+    y, z = q.reshape(graph.n, -1), torch.ones(graph.n, 1, dtype=q.dtype)
     for k in range(cap + 1):
         if float(((y / z) - mean.reshape(1, -1)).abs().max()) < tol:
             return k
@@ -54,18 +46,18 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(args.seed)
-    for name, graph in (("complete", complete), ("ring", ring), ("directed_ring", directed_ring)):
+    for name, builtin in GRAPHS:
         for n in (2, 4, 8, 16):
-            edges = graph(n)
+            graph = builtin_graph(builtin, n)
             q = torch.softmax(3 * torch.randn(n, args.rows, args.classes, generator=g, dtype=torch.float64), -1)
-            d = diameter(n, edges)
-            res = ratio_consensus(q, n, edges, tol=args.tol)
-            tight = ratio_consensus(q, n, edges, tol=args.tol, window=d)
+            d = graph.diameter()
+            res = ratio_consensus(q, graph, tol=args.tol)
+            tight = ratio_consensus(q, graph, tol=args.tol, window=d)
             err = float((res.value - q.mean(0)).abs().max())
             print(json.dumps({
                 "graph": name, "n": n, "diameter": d, "tol": args.tol,
                 "stop_rounds": res.rounds, "stop_rounds_diam": tight.rounds,
-                "exact_rounds": exact_rounds(q, n, edges, args.tol),
+                "exact_rounds": exact_rounds(q, graph, args.tol),
                 "converged": res.converged and tight.converged, "max_error": err,
             }), flush=True)
 

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # tests/: consensus_reference, the all-nodes consensus
 
 
 def make_checkpoint(path: Path, agents: int) -> Path:
@@ -61,9 +61,10 @@ def vectorized(ckpt: Path, agents: int, graph: str, images: int, episodes: int, 
     vectorized ratio consensus on the very q_i of the same episodes (same graph, window, tol)."""
     import torch
 
-    from agents.consensus import diameter, ratio_consensus
+    from agents.consensus import smallest_window
     from agents.data import load_dataset
     from agents.graph import load_graph
+    from consensus_reference import ratio_consensus
     from learner.checkpoint import load_model
     from learner.config import TrainConfig
     from learner.evaluate import eval_poses, evaluate
@@ -92,7 +93,7 @@ def vectorized(ckpt: Path, agents: int, graph: str, images: int, episodes: int, 
         for start in range(0, len(test), episodes):
             out = rollout(net, test.images[start:start + episodes], poses0[start:start + episodes, None], mix, wcfg, "greedy")
             q = out.q[:, 0].permute(1, 0, 2).double()  # (N, B, M): what the N agents hold
-            rounds.append(ratio_consensus(q, agents, g.edges, tol=tol, window=diameter(agents, g.edges)).rounds)
+            rounds.append(ratio_consensus(q, g, tol=tol, window=smallest_window(g)).rounds)
     return {"episodes_per_s": eps, "median_episodes_per_s": median_eps, "rounds": sum(rounds) / len(rounds)}
 
 
@@ -100,12 +101,13 @@ def consensus_rounds(agents: int, graph: str, tol: float = 1e-6) -> int:
     """Rounds from standard-normal q (64 × 10 per agent): the graph's own figure, whatever the network."""
     import torch
 
-    from agents.consensus import diameter, ratio_consensus
+    from agents.consensus import smallest_window
     from agents.graph import load_graph
+    from consensus_reference import ratio_consensus
 
     g = load_graph(graph, agents)
     q = torch.randn(agents, 64, 10, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    return ratio_consensus(q, agents, g.edges, tol=tol, window=diameter(agents, g.edges)).rounds
+    return ratio_consensus(q, g, tol=tol, window=smallest_window(g)).rounds
 
 
 def step_compute_ms(rows: int, steps: int = 50) -> float:

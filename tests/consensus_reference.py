@@ -1,0 +1,162 @@
+"""Reference forms of ratio consensus, for the tests and benchmarks only (docs/CONSENSUS.md).
+
+An agent process runs agents/consensus.py's RatioConsensusNode and never sees the whole graph.
+To check it, the tests need what no agent can have: every node at once. `ratio_consensus` runs
+all n nodes as tensors with a leading node dimension, through the very update functions a node
+calls (so the floats can be compared bit for bit); `make_nodes` and `run_lockstep` drive n real
+nodes in lockstep, with an optional loss model; `mixing_matrix` is the round as a matrix, for
+checks and for the benchmarks' oracle. Benchmarks import this file by putting tests/ on sys.path.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import torch
+
+from agents.consensus import RatioConsensusNode, check_params, check_value, shares, spread_of, stop_rule, update
+from agents.graph import Graph
+
+
+@dataclass
+class ConsensusResult:
+    """Outcome of :func:`ratio_consensus`.
+
+    value: (n, *shape), each node's final ratio estimate r_j.
+    rounds: rounds run (0 for n == 1).
+    spread: when converged, the spread every node saw at the last check (< tol); otherwise the actual
+        max over nodes and entries of r_j − min over nodes of r_j at the final round.
+    converged: the stopping rule fired (False: stopped by max_rounds).
+    """
+
+    value: torch.Tensor
+    rounds: int
+    spread: float
+    converged: bool
+
+
+def mixing_matrix(graph: Graph, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """The column-stochastic W of one round: y(k+1) = W y(k), W[dst, src] = 1/(1 + D⁺_src)."""
+    w = torch.zeros(graph.n, graph.n, dtype=dtype)
+    for j in range(graph.n):
+        w[j, j] = 1.0 / (1 + graph.out_degree(j))
+    for src, dst in graph.edges:
+        w[dst, src] = 1.0 / (1 + graph.out_degree(src))
+    return w
+
+
+def ratio_consensus(
+    values: torch.Tensor,
+    graph: Graph,
+    tol: float = 1e-6,
+    max_rounds: int = 10_000,
+    window: int | None = None,
+) -> ConsensusResult:
+    """Run ratio consensus with the max/min stopping rule for all n nodes at once.
+
+    values: (n, *shape), float32 or float64; node j starts from values[j]. Computed in that dtype on
+    its device; y(k+1) = W y(k) evaluated as an ordered sum of gathered shares, so that each node's
+    floats equal those of RatioConsensusNode (a loop over rounds only, none over nodes). The graph
+    must be strongly connected (GraphError otherwise). window: D, the check period, must be >= the
+    diameter (ValueError otherwise); default n.
+    """
+    # One function, not three: the set-up, the round loop and the result share a dozen tensors.
+    n = graph.n
+    check_value(values)
+    if values.dim() < 1 or values.shape[0] != n:
+        raise ValueError(f"values must have shape (n={n}, ...), got {tuple(values.shape)}")
+    window = n if window is None else int(window)
+    check_params(tol, max_rounds, window)
+    diam = graph.diameter()  # raises when not strongly connected
+    if window < diam:
+        raise ValueError(f"window={window} is smaller than the diameter {diam}; nodes could not agree")
+    if n == 1:
+        return ConsensusResult(values.clone(), 0, 0.0, True)
+
+    dev, dt = values.device, values.dtype
+    ins = [graph.in_neighbours(j) for j in range(n)]
+    slots = max(len(v) for v in ins)
+    # Slot s of node j: its s-th in-neighbour (ascending); padding gathers a zero row (index n) for the
+    # sums and the node itself for max/min, both of which leave the result unchanged.
+    sum_idx = torch.tensor([v + [n] * (slots - len(v)) for v in ins], dtype=torch.long, device=dev)
+    ext_idx = torch.tensor([v + [j] * (slots - len(v)) for j, v in enumerate(ins)], dtype=torch.long, device=dev)
+    bshape = (n,) + (1,) * (values.dim() - 1)
+    denom = torch.tensor([1.0 + graph.out_degree(j) for j in range(n)], dtype=dt, device=dev).reshape(bshape)
+
+    y = values.clone()
+    z = torch.ones(bshape, dtype=dt, device=dev)
+    r = y / z
+    M, m = r, r
+    k, converged, spread = 0, False, None
+    done = max_rounds == 0
+    while not done:
+        ys, zs = shares(y, z, denom)
+        ys_pad = torch.cat([ys, ys.new_zeros((1,) + ys.shape[1:])])
+        zs_pad = torch.cat([zs, zs.new_zeros((1,) + zs.shape[1:])])
+        gy, gz = ys_pad[sum_idx], zs_pad[sum_idx]  # (n, slots, ...)
+        gM, gm = M[ext_idx], m[ext_idx]
+        y, z, r, M, m = update(
+            ys, zs,
+            [gy[:, s] for s in range(slots)], [gz[:, s] for s in range(slots)],
+            M, m,
+            [gM[:, s] for s in range(slots)], [gm[:, s] for s in range(slots)],
+        )
+        k += 1
+        M, m, done, converged, spread = stop_rule(k, window, max_rounds, tol, r, M, m, n)
+
+    if converged:
+        final_spread = float(spread.max())
+    else:  # the actual spread of the ratios across nodes (r == values when no round ran)
+        final_spread = float(spread_of(r.amax(dim=0, keepdim=True), r.amin(dim=0, keepdim=True), 1).max())
+    return ConsensusResult(r, k, final_spread, converged)
+
+
+def make_nodes(
+    values: torch.Tensor,
+    graph: Graph,
+    tol: float = 1e-6,
+    max_rounds: int = 10_000,
+    window: int | None = None,
+    robust: bool = True,
+) -> list[RatioConsensusNode]:
+    """One RatioConsensusNode per node of the graph (node j starts from values[j]); no connectivity
+    check, so the tests can show what happens without it."""
+    return [
+        RatioConsensusNode(j, values[j], graph.out_degree(j), graph.in_neighbours(j), tol=tol, window=window,
+                           max_rounds=max_rounds, robust=robust, n=graph.n)
+        for j in range(graph.n)
+    ]
+
+
+def run_lockstep(
+    nodes: Sequence[RatioConsensusNode],
+    drop: Callable[[int, int, int], bool] | None = None,
+) -> None:
+    """Exchange payloads among ``nodes`` (node j at index j) round by round until all are done.
+
+    drop(src, dst, round) -> True loses that payload (round: the payload's "round"). Nodes that have
+    stopped keep sending their final payload while any node runs.
+    """
+    while not all(node.done for node in nodes):
+        sent = {node.node: node.outgoing() for node in nodes}
+        for dst in nodes:
+            if dst.done:
+                continue
+            for src in dst.in_neighbours:
+                payload = sent.get(src)
+                if payload is None or (drop is not None and drop(src, dst.node, payload["round"])):
+                    continue
+                dst.receive(src, payload)
+        for node in list(nodes):
+            if not node.done:
+                node.advance()
+
+
+def nodes_result(nodes: Sequence[RatioConsensusNode]) -> ConsensusResult:
+    """Gather nodes into a ConsensusResult (rounds: the most any node ran; spread: the largest seen)."""
+    return ConsensusResult(
+        torch.stack([node.value for node in nodes]),
+        max(node.rounds for node in nodes),
+        max(node.spread for node in nodes),
+        all(node.converged for node in nodes),
+    )
