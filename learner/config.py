@@ -42,6 +42,8 @@ class TrainConfig(DictConfig):
     dataset: str = field(default="mnist", metadata={"help": "mnist, fashion-mnist, kmnist or cifar10"})
     data_dir: str = field(default="", metadata={"help": "dataset folder (default $MAIC_DATA_DIR or ~/.cache/maic/data)"})
     download: bool = field(default=True, metadata={"help": "download the dataset when it is missing"})
+    resize: int = field(default=0, metadata={"help": "resize every image to SxS pixels (0 = keep the size)"})
+    grayscale: bool = field(default=False, metadata={"help": "convert the images to one grey channel"})
     train_subset: int = field(default=0, metadata={"help": "use only the first K training images (0 = all)"})
     test_subset: int = field(default=0, metadata={"help": "evaluate on the first K test images (0 = all)"})
     eval_batch: int = field(default=2000, metadata={"help": "test images per evaluation batch"})
