@@ -23,10 +23,6 @@ class Shutdown(BaseException):
         self.signum = signum
 
 
-class Stop(Exception):
-    """The world said the run is over."""
-
-
 def setup_logging(name: str, level: int = logging.INFO) -> logging.Logger:
     """One line per event on stderr, prefixed with the process's role, e.g. '[agent 1]'."""
     handler = logging.StreamHandler(sys.stderr)

@@ -115,7 +115,7 @@ class Kind:
 
 
 KINDS: dict[str, Kind] = {
-    "episodes": Kind(1, {
+    "episodes": Kind(2, {
         "batch": int, "epoch": int, "stage": int, "mode": Choice(MODES), "policy": Choice(POLICIES),
         "version": int, "seed": int, "communicate": bool,
         "window": int, "stride": int, "horizon": int, "tol": float, "max_rounds": int,

@@ -15,11 +15,9 @@ from typing import Sequence
 
 from agents.data import DataError
 from agents.graph import GraphError
+from deploy import experiment_cli, swarm_cli
 from learner.checkpoint import CheckpointError
 from learner.config import TrainConfig
-
-# Modules that add subcommands: each has add_commands(subparsers, eval_flags).
-EXTRA_COMMANDS: tuple[str, ...] = ("deploy.swarm_cli", "deploy.experiment_cli")
 
 USER_ERRORS = (DataError, GraphError, CheckpointError, ValueError, FileNotFoundError)
 
@@ -148,8 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default="greedy", help="greedy, sample or uniform")
     p.set_defaults(func=cmd_show)
 
-    for module in EXTRA_COMMANDS:
-        __import__(module, fromlist=["add_commands"]).add_commands(sub, eval_flags)
+    swarm_cli.add_commands(sub, eval_flags)
+    experiment_cli.add_commands(sub, eval_flags)
     return parser
 
 

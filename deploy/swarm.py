@@ -1,7 +1,8 @@
 """`maic swarm`: the world, N agents and the learner as OS processes on one machine, supervised.
 
 The supervisor hosts the Zenoh hub (a session listening on a free loopback port, so several swarms
-never meet) and starts every process with exec (`python -m deploy.cli agent|world|learner ...`),
+never meet), writes the run's plan (deploy/plan.py) once and starts every process with exec
+(`python -m deploy.cli agent|world|learner --plan FILE`),
 never a bare fork (a child forked after a session was opened hangs). Children run in their own
 session, so Ctrl-C reaches only the supervisor, which then shuts them down; each child also
 watches its parent and exits if the supervisor disappears, so nothing is orphaned.
@@ -15,40 +16,26 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from dataclasses import MISSING, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+from pathlib import Path
 
 from agents.lifecycle import Shutdown, install
 from agents.swarm_config import SwarmConfig
 from bus import keys
 from bus.session import close_session, free_port, open_session
+from deploy.plan import FILE as PLAN_FILE
+from deploy.plan import SwarmPlan
 
 log = logging.getLogger("maic.swarm")
 
 GRACE = 5.0  # seconds between SIGTERM and SIGKILL
 FINISH = 20.0  # seconds the others get to stop after the world is done
-
-
-def config_argv(obj: Any, skip: tuple[str, ...] = ()) -> list[str]:
-    """A dataclass as the flags deploy/cli.add_config_flags parses back (only non-default values)."""
-    argv: list[str] = []
-    for f in fields(obj):
-        if f.name in skip:
-            continue
-        value = getattr(obj, f.name)
-        default = f.default if f.default is not MISSING else None
-        if value == default:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, bool):
-            argv.append(flag if value else "--no-" + f.name.replace("_", "-"))
-        else:
-            argv += [flag, str(value)]
-    return argv
 
 
 def describe_exit(rc: int) -> str:
@@ -82,23 +69,13 @@ def command(role: str, *args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", role, *args, "--parent-pid", str(os.getpid())]
 
 
-def plan(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, graph: str, checkpoint: str,
-         predictions: str, summary: str, resume: bool, threads: int) -> list[Child]:
-    """The processes of a swarm: learner, agents 0..N−1, world (all flags spelled out)."""
-    bus = config_argv(swarm)
-    common = ["--agents", str(agents), "--graph", graph, "--threads", str(threads)]
-    how = ["--train"] if mode == "train" else ["--eval", checkpoint]
-    learner = command("learner", *how, *train_argv, *common, *bus)
-    children = [Child("learner", learner + (["--resume"] if resume else []), restart_argv=learner + ["--resume"])]
-    for i in range(agents):
-        children.append(Child(f"agent {i}", command("agent", "--id", str(i), *common, *bus)))
-    world = command("world", *how, *train_argv, *common, *bus, "--no-serve-hub")
-    if predictions:
-        world += ["--predictions", predictions]
-    if summary:
-        world += ["--summary", summary]
-    children.append(Child("world", world))
-    return children
+def children(plan: SwarmPlan, path: Path) -> list[Child]:
+    """The processes of a swarm: learner, agents 0..N−1, world, each reading the plan at `path`."""
+    learner = command("learner", "--plan", str(path))
+    out = [Child("learner", learner, restart_argv=learner + ["--resume"])]
+    out += [Child(f"agent {i}", command("agent", "--plan", str(path), "--id", str(i))) for i in range(plan.train.agents)]
+    out.append(Child("world", command("world", "--plan", str(path), "--no-serve-hub")))
+    return out
 
 
 def supervise(children: list[Child], swarm: SwarmConfig) -> int:
@@ -175,18 +152,17 @@ def shutdown(children: list[Child]) -> None:
             c.proc.wait()
 
 
-def launch(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, graph: str, checkpoint: str = "",
-           predictions: str = "", summary: str = "", resume: bool = False, threads: int = 1) -> int:
+def launch(plan: SwarmPlan) -> int:
     """Host the hub, run the swarm, return its exit code."""
     install()
     try:
-        return _launch(mode, train_argv, swarm, agents, graph, checkpoint, predictions, summary, resume, threads)
+        return _launch(plan)
     except Shutdown:  # Ctrl-C before the children were started
         return 130
 
 
-def _launch(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, graph: str, checkpoint: str,
-            predictions: str, summary: str, resume: bool, threads: int) -> int:
+def _launch(plan: SwarmPlan) -> int:
+    swarm = plan.swarm
     session = None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"
@@ -195,11 +171,14 @@ def _launch(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, g
             swarm.hub = f"tcp/127.0.0.1:{free_port()}"
         session = open_session(swarm.bus(serve_hub=True))
         where = f"hub {swarm.hub}"
+    # training writes the plan into its run folder; an evaluation has none, so a temporary one
+    folder = Path(plan.train.out) if plan.mode == "train" else Path(tempfile.mkdtemp(prefix="maic-swarm-"))
     try:
+        path = plan.write(folder / PLAN_FILE)
         token = session.liveliness().declare_token(keys.alive(swarm.run, "supervisor", 0)) if session else None
-        log.info("maic swarm: %s, %d agents on graph %s, run %r, %s", mode, agents, graph, swarm.run, where)
-        children = plan(mode, train_argv, swarm, agents, graph, checkpoint, predictions, summary, resume, threads)
-        rc = supervise(children, swarm)
+        log.info("maic swarm: %s, %d agents on graph %s, run %r, %s", plan.mode, plan.train.agents, plan.train.graph,
+                 swarm.run, where)
+        rc = supervise(children(plan, path), swarm)
         if token is not None:
             token.undeclare()
         if rc == 0:
@@ -207,3 +186,5 @@ def _launch(mode: str, train_argv: list[str], swarm: SwarmConfig, agents: int, g
         return rc
     finally:
         close_session(session)
+        if plan.mode != "train":
+            shutil.rmtree(folder, ignore_errors=True)

@@ -27,20 +27,22 @@ def _common(p: argparse.ArgumentParser, train_flags: bool = True) -> None:
     else:
         add_config_flags(p, TrainConfig, only=("agents", "graph", "threads"))
     add_config_flags(p, SwarmConfig)
+    p.add_argument("--plan", default="", help="a swarm plan written by `maic swarm` (its flags are then ignored)")
     p.add_argument("--parent-pid", type=int, default=0, help=argparse.SUPPRESS)
     # None = not given: with --eval the checkpoint's value is used
     p.set_defaults(agents=None, graph=None)
 
 
-def _mode(p: argparse.ArgumentParser) -> None:
-    g = p.add_mutually_exclusive_group(required=True)
+def _mode(p: argparse.ArgumentParser, required: bool = False) -> None:
+    """--train or --eval; a child of `maic swarm` gives neither: its --plan says."""
+    g = p.add_mutually_exclusive_group(required=required)
     g.add_argument("--train", action="store_true", help="train through the swarm (TrainConfig flags apply)")
     g.add_argument("--eval", metavar="CHECKPOINT", default="", help="evaluate a checkpoint through the swarm")
 
 
 def add_commands(sub, eval_flags=None) -> None:
     p = sub.add_parser("swarm", help="world, N agents and the learner as processes over Zenoh, supervised")
-    _mode(p)
+    _mode(p, required=True)
     _common(p)
     p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
     p.add_argument("--summary", default="", help="write the world's figures (accuracy, episodes/s, latencies) as JSON")
@@ -101,6 +103,23 @@ def swarm_config(args: argparse.Namespace) -> SwarmConfig:
     return config_from_args(args, SwarmConfig)
 
 
+def plan_of(args: argparse.Namespace, needs_mode: bool = True):
+    """The run's plan: the --plan file `maic swarm` wrote, else one built from the flags (a process
+    started by hand, across hosts). A --resume flag (the supervisor's restart of the learner) wins."""
+    from deploy.plan import SwarmPlan
+
+    if args.plan:
+        plan = SwarmPlan.read(args.plan)
+    else:
+        if needs_mode and not (args.train or args.eval):
+            raise ValueError("one of --train, --eval CHECKPOINT or --plan FILE is required")
+        plan = SwarmPlan("eval" if getattr(args, "eval", "") else "train", train_config(args), swarm_config(args),
+                         getattr(args, "eval", ""), getattr(args, "predictions", ""), getattr(args, "summary", ""))
+    plan.resume = plan.resume or getattr(args, "resume", False)
+    plan.train.threads = max(1, plan.train.threads)
+    return plan
+
+
 def _graph(cfg: TrainConfig):
     from agents.graph import load_graph
 
@@ -128,22 +147,12 @@ def _process(role: str, args: argparse.Namespace):
 
 def cmd_swarm(args: argparse.Namespace) -> int:
     from agents.lifecycle import setup_logging
-    from deploy.swarm import config_argv, launch
+    from deploy.swarm import launch
 
     setup_logging("swarm")
-    cfg = train_config(args)
-    swarm = swarm_config(args)
-    _graph(cfg)  # refuse a bad graph before anything starts
-    mode = "eval" if args.eval else "train"
-    skip = ("agents", "graph", "threads")
-    train_argv = config_argv(cfg, skip=skip) if mode == "train" else _eval_argv(cfg)
-    exit_now(launch(mode, train_argv, swarm, cfg.agents, cfg.graph, args.eval, args.predictions, args.summary,
-                    args.resume, threads=max(1, cfg.threads)))
-
-
-def _eval_argv(cfg: TrainConfig) -> list[str]:
-    argv = ["--test-subset", str(cfg.test_subset), "--seed", str(cfg.seed)]
-    return argv + (["--data-dir", cfg.data_dir] if cfg.data_dir else [])
+    plan = plan_of(args)
+    _graph(plan.train)  # refuse a bad graph before anything starts
+    exit_now(launch(plan))
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -151,9 +160,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from agents.node import AgentNode
 
     _process(f"agent {args.id}", args)
-    cfg = train_config(args)
+    plan = plan_of(args, needs_mode=False)
     try:
-        rc = AgentNode(args.id, _graph(cfg), swarm_config(args), threads=max(1, cfg.threads)).serve()
+        rc = AgentNode(args.id, _graph(plan.train), plan.swarm, threads=plan.train.threads).serve()
     except Shutdown as exc:
         rc = 128 + exc.signum
     exit_now(rc)
@@ -164,19 +173,19 @@ def cmd_learner(args: argparse.Namespace) -> int:
     from learner.server import LearnerNode
 
     _process("learner", args)
-    cfg = train_config(args)
-    swarm = swarm_config(args)
+    plan = plan_of(args)
+    cfg, swarm = plan.train, plan.swarm
     graph = _graph(cfg)
     try:
-        if args.eval:
-            node = LearnerNode.serving(Path(args.eval), swarm, graph)
+        if plan.mode == "eval":
+            node = LearnerNode.serving(Path(plan.checkpoint), swarm, graph)
         else:
             last = Path(cfg.out) / "last.pt"
-            if args.resume and last.is_file():
+            if plan.resume and last.is_file():
                 node = LearnerNode.resume(last, cfg, swarm, graph)
             else:
                 node = _fresh_learner(cfg, swarm, graph)
-        node.cfg.threads = max(1, cfg.threads)
+        node.cfg.threads = cfg.threads
         rc = node.serve()
     except Shutdown as exc:
         rc = 128 + exc.signum
@@ -200,36 +209,36 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 def _world(args: argparse.Namespace) -> int:
     from agents.data import load_dataset
-    from agents.lifecycle import Shutdown, Stop
-    from agents.world_node import WorldError, WorldNode
+    from agents.lifecycle import Shutdown
+    from bus.node import Stop
     from deploy.cli import write_predictions
     from learner.evaluate import eval_poses
-    from learner.train import epoch_generator, stage_of
+    from learner.world_node import WorldError, WorldNode
 
     _process("world", args)
-    cfg = train_config(args)
-    swarm = swarm_config(args)
+    plan = plan_of(args)
+    cfg, swarm, evaluating = plan.train, plan.swarm, plan.mode == "eval"
     graph = _graph(cfg)
     test = load_dataset(cfg.dataset, False, cfg.data_dir or None, cfg.download).subset(cfg.test_subset)
-    train_set = None if args.eval else load_dataset(cfg.dataset, True, cfg.data_dir or None, cfg.download).subset(cfg.train_subset)
+    train_set = None if evaluating else load_dataset(cfg.dataset, True, cfg.data_dir or None, cfg.download).subset(cfg.train_subset)
     wcfg = cfg.world_config()
     _, _, H, W = test.images.shape
     node = WorldNode(graph.n, test.classes, wcfg, swarm, cfg.communicate, seed=cfg.seed, serve_hub=args.serve_hub)
-    summary: dict = {"mode": "eval" if args.eval else "train", "agents": graph.n, "graph": graph.source}
+    summary: dict = {"mode": plan.mode, "agents": graph.n, "graph": graph.source}
     try:
         with node:
             node.wait_members()
             node.wait_version()
             test_poses = eval_poses(wcfg, len(test), graph.n, H, W, cfg.seed)
             try:
-                if args.eval:
+                if evaluating:
                     acc, pred = node.evaluate(test.images, test.labels, test_poses, swarm.policy, swarm.episodes)
                     summary["accuracy"] = acc
-                    if args.predictions:
-                        write_predictions(args.predictions, test.labels.tolist(), pred.tolist())
-                        log.info("predictions: %s", args.predictions)
+                    if plan.predictions:
+                        write_predictions(plan.predictions, test.labels.tolist(), pred.tolist())
+                        log.info("predictions: %s", plan.predictions)
                 else:
-                    rows = node.train(cfg, train_set, test, test_poses, Path(cfg.out), stage_of, epoch_generator)
+                    rows = node.train(cfg, train_set, test, test_poses, Path(cfg.out))
                     summary["epochs"] = rows
                     summary["accuracy"] = rows[-1]["test_greedy"] if rows else float("nan")
             except WorldError as exc:
@@ -248,8 +257,8 @@ def _world(args: argparse.Namespace) -> int:
              "%.1f consensus rounds (%.2f ms) per batch, %d failed batch(es), %d disagreement(s)",
              s["mode"], 100 * s["accuracy"], len(test), s["episodes_per_s"], s["step_ms"], s["exchange_ms"],
              s["consensus_rounds"], s["consensus_ms"], s["failed_batches"], s["disagreements"])
-    if args.summary:
-        Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.summary).write_text(json.dumps(summary, indent=1) + "\n")
+    if plan.summary:
+        Path(plan.summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(plan.summary).write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k not in ("epochs", "failures")}), file=sys.stdout, flush=True)
     return 0

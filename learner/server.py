@@ -15,6 +15,7 @@ for them instead of waiting for the next update. In evaluation it only serves a 
 """
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -24,29 +25,28 @@ import torch
 
 from agents.config import ModelConfig, WorldConfig
 from agents.graph import Graph
-from agents.lifecycle import Stop
 from agents.net import AgentNet
 from agents.swarm_config import SwarmConfig
 from bus import keys, wire
-from bus.mailbox import Mailbox
-from bus.session import close_session, open_session
-from learner import checkpoint, replay
+from bus.node import BusNode, Pub, Stop, Sub
+from learner import checkpoint, metrics, replay
 from learner.config import TrainConfig
 from learner.schedule import stage_of
 from learner.train import make_optimizer
 
 log = logging.getLogger("maic.learner")
 
+UPDATES = "learner_updates.jsonl"  # one row per update: batch, version, loss, reward, gaps, staleness
 INCOMPLETE_GRACE = 5.0  # seconds a batch the world finished may stay incomplete here before it is skipped
 
 
-class LearnerNode:
+class LearnerNode(BusNode):
     def __init__(self, cfg: TrainConfig, swarm: SwarmConfig, graph: Graph, net: AgentNet, version: int = 0,
                  train: bool = True, out: str | Path = "", last_batch: int = -1, optimizer_state: dict | None = None,
                  stage: int | None = None, note: str = ""):
+        super().__init__(swarm.run, swarm.bus(), "learner", 0)
         self.cfg = cfg
         self.swarm = swarm
-        self.run = keys.check_run(swarm.run)
         self.graph = graph
         self.n = graph.n
         self.mix = graph.mix_matrix()
@@ -58,9 +58,6 @@ class LearnerNode:
         self.stage = stage if stage is not None else stage_of(cfg, 0)
         self.epoch = 0
         self.updates = 0
-        self.box = Mailbox()
-        self.drops = wire.Drops("learner")
-        self.session = None
         self.opt = make_optimizer(net, self.stage, cfg) if train else None
         if optimizer_state is not None and self.opt is not None:
             self.opt.load_state_dict(optimizer_state)
@@ -80,6 +77,7 @@ class LearnerNode:
         """The network `learner.train.prepare` would build for cfg (same seed, same initial weights)."""
         torch.manual_seed(cfg.seed)
         net = AgentNet(cfg.model_config(channels, height, width, classes))
+        (Path(cfg.out) / UPDATES).unlink(missing_ok=True)
         return cls(cfg, swarm, graph, net, version=0, train=True, note="fresh weights")
 
     @classmethod
@@ -97,6 +95,9 @@ class LearnerNode:
                    note=f"resumed from {path} (version {saved} saved, now {version})")
         node.epoch = int(info.get("epoch_index", 0))
         node.updates = int(info.get("updates", 0))
+        log_path = path.parent / UPDATES  # updates after the checkpoint are lost: so are their rows
+        kept = [r for r in metrics.read(log_path) if r.get("batch", -1) <= node.last_batch]
+        log_path.write_text("".join(json.dumps(r) + "\n" for r in kept))
         return node
 
     @classmethod
@@ -110,29 +111,14 @@ class LearnerNode:
     # ------------------------------------------------------------------------------- the bus
 
     def _open(self) -> None:
-        import zenoh
-
-        self.session = s = open_session(self.swarm.bus())
         run = self.run
-        block = zenoh.CongestionControl.BLOCK
-        self._pubs = {
-            "weights": s.declare_publisher(keys.weights(run), congestion_control=block),
-            "status": s.declare_publisher(keys.status(run), congestion_control=block),
-        }
-        self._subs = [
-            s.declare_subscriber(keys.control(run), wire.listener("control", run, self.drops, self._on_control)),
-            s.declare_queryable(keys.weights(run), self._on_query_weights),
-            s.declare_queryable(keys.status(run), self._on_query_status),
-            s.liveliness().declare_subscriber(keys.alive_all(run), self._on_alive),
-        ]
+        subs = [Sub(keys.control(run), "control", self._on_control)]
         if self.training:
-            self._subs += [
-                s.declare_subscriber(keys.episodes(run), wire.listener("episodes", run, self.drops, self._on_episodes)),
-                s.declare_subscriber(keys.trajectories(run),
-                                     wire.listener("trajectory", run, self.drops, self._on_trajectory, keys.sender_of)),
-                s.declare_subscriber(keys.outcome(run), wire.listener("outcome", run, self.drops, self._on_outcome)),
-            ]
-        self._token = s.liveliness().declare_token(keys.alive(run, "learner", 0))
+            subs += [Sub(keys.episodes(run), "episodes", self._on_episodes),
+                     Sub(keys.trajectories(run), "trajectory", self._on_trajectory, keys.sender_of),
+                     Sub(keys.outcome(run), "outcome", self._on_outcome)]
+        self.open({"weights": Pub(keys.weights(run)), "status": Pub(keys.status(run))}, subs,
+                  {keys.weights(run): self._on_query_weights, keys.status(run): self._on_query_status}, alive_history=False)
 
     def _on_control(self, msg: dict) -> None:
         if msg["command"] == "stop":
@@ -154,11 +140,8 @@ class LearnerNode:
             b = msg["batch"]
             self.box.discard(lambda k: k[0] in ("ep", "traj") and k[1] == b)
 
-    def _on_alive(self, sample) -> None:
-        import zenoh
-
-        who = keys.parse_alive(str(sample.key_expr))
-        if who is None or who[0] != "agent" or sample.kind != zenoh.SampleKind.DELETE or self.box.get(("stop",)):
+    def on_alive(self, who: tuple[str, int], alive: bool) -> None:
+        if who[0] != "agent" or alive or self.box.get(("stop",)):
             return
         # the world fails the running batch (its outcome says so) and this learner drops that batch's parts then
         log.warning("learner: agent %d died (its liveliness token is gone)", who[1])
@@ -181,8 +164,8 @@ class LearnerNode:
                                           model_config=self.net.cfg.to_dict(), tensors=tensors)
         self._status_bytes = wire.encode("status", self.run, 0, version=self.version, batch=self.last_batch,
                                          epoch=self.epoch, stage=self.stage, updates=self.updates, note=note, **self._last)
-        self._pubs["weights"].put(self._weights_bytes)
-        self._pubs["status"].put(self._status_bytes)
+        self.pubs["weights"].put(self._weights_bytes)
+        self.pubs["status"].put(self._status_bytes)
 
     # ------------------------------------------------------------------------------ the loop
 
@@ -206,16 +189,12 @@ class LearnerNode:
                 log.info("learner: checkpoint %s", path)
             return 0
         finally:
-            if self.drops.total:
-                log.warning("learner: %s", self.drops.summary())
-            close_session(self.session)
+            self.close()
 
     def _next_batch(self) -> int | None:
         """The oldest batch the world finished whose episodes and N trajectories are all here."""
 
         def ready(items):
-            if ("stop",) in items:
-                raise Stop(items[("stop",)])
             done = sorted(k[1] for k in items if k[0] == "ok")
             for b in done:
                 if ("ep", b) in items and all(("traj", b, i) in items for i in range(self.n)):
@@ -224,7 +203,7 @@ class LearnerNode:
                     return -1 - b  # give up on b
             return None
 
-        b = self.box.wait_for(ready, 1.0)
+        b = self.wait(ready, 1.0)
         if b is None:
             return None
         if b < 0:
@@ -280,6 +259,7 @@ class LearnerNode:
         self.last_batch = b
         self._last = {"loss": float(rep.loss.detach()), "reward": float(rep.reward.detach().mean()),
                       "logprob_gap": g["logprob_gap"], "q_gap": g["q_gap"], "staleness": staleness}
+        metrics.append(self.out / UPDATES, {"batch": b, "version": self.version, **self._last})
         note = ""
         if g["pose_mismatches"]:
             note = f"batch {b}: {g['pose_mismatches']} replayed poses differ from the recorded ones"
@@ -294,20 +274,11 @@ class LearnerNode:
     # --------------------------------------------------------------------------- checkpoints
 
     def payload(self) -> dict[str, Any]:
-        """The core trainer's checkpoint keys (so `maic eval` reads it) plus the swarm's bookkeeping."""
-        return {
-            "config": self.cfg.to_dict(),
-            "model_config": self.net.cfg.to_dict(),
-            "model": self.net.state_dict(),
-            "optimizer": self.opt.state_dict() if self.opt is not None else {},
-            "stage": self.stage,
-            "epoch": self.epoch,
-            "weights_version": self.version,
-            "torch_rng": torch.get_rng_state(),
-            "metrics": dict(self._last),
-            "swarm": {"batch": self.last_batch, "updates": self.updates, "epoch_index": self.epoch,
-                      "checkpoint_every": max(1, self.swarm.checkpoint_every)},
-        }
+        """The core trainer's checkpoint (so `maic eval` reads it) plus the swarm's bookkeeping."""
+        return checkpoint.payload(self.cfg, self.net, self.opt, self.epoch, dict(self._last), stage=self.stage,
+                                  version=self.version, swarm={"batch": self.last_batch, "updates": self.updates,
+                                                               "epoch_index": self.epoch,
+                                                               "checkpoint_every": max(1, self.swarm.checkpoint_every)})
 
     def save(self, epoch_file: bool = False, final: bool = False) -> Path:
         payload = self.payload()

@@ -22,17 +22,17 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
-from agents import world
 from agents.config import WorldConfig
-from agents.lifecycle import Stop
+from agents.data import ImageSet
 from agents.swarm_config import SwarmConfig
 from bus import keys, wire
-from bus.mailbox import Mailbox
-from bus.session import close_session, open_session
+from bus.node import BusNode, Pub, Sub
+from learner.config import TrainConfig
+from learner.schedule import epoch_batches
 
 log = logging.getLogger("maic.world")
 
@@ -110,20 +110,16 @@ class Stats:
         }
 
 
-class WorldNode:
+class WorldNode(BusNode):
     def __init__(self, agents: int, classes: int, wcfg: WorldConfig, swarm: SwarmConfig, communicate: bool = True,
                  seed: int = 0, serve_hub: bool = False):
+        super().__init__(swarm.run, swarm.bus(serve_hub), "world", 0)
         self.n = agents
         self.classes = classes
         self.wcfg = wcfg
         self.swarm = swarm
-        self.run = keys.check_run(swarm.run)
         self.communicate = communicate
         self.seed = seed
-        self.serve_hub = serve_hub
-        self.box = Mailbox()
-        self.drops = wire.Drops("world")
-        self.session = None
         self.next_batch = 0
         self.version = -1
         self.stats = Stats()
@@ -132,33 +128,12 @@ class WorldNode:
 
     # ------------------------------------------------------------------------------- the bus
 
-    def open(self) -> "WorldNode":
-        import zenoh
-
-        self.session = s = open_session(self.swarm.bus(self.serve_hub))
-        block = zenoh.CongestionControl.BLOCK
-        run = self.run
-        self._pubs = {
-            "episodes": s.declare_publisher(keys.episodes(run), congestion_control=block),
-            "control": s.declare_publisher(keys.control(run), congestion_control=block),
-            "outcome": s.declare_publisher(keys.outcome(run), congestion_control=block),
-        }
-        self._subs = [
-            s.declare_subscriber(keys.agent_results(run), wire.listener("result", run, self.drops, self._on_result, keys.sender_of)),
-            s.declare_subscriber(keys.status(run), wire.listener("status", run, self.drops, self._on_status)),
-            s.liveliness().declare_subscriber(keys.alive_all(run), self._on_alive, history=True),
-        ]
-        self._token = s.liveliness().declare_token(keys.alive(run, "world", 0))
-        return self
-
-    def close(self) -> None:
-        if self.drops.total:
-            log.warning("world: %s", self.drops.summary())
-        close_session(self.session)
-        self.session = None
-
     def __enter__(self) -> "WorldNode":
-        return self.open()
+        run = self.run
+        self.open({"episodes": Pub(keys.episodes(run)), "control": Pub(keys.control(run)), "outcome": Pub(keys.outcome(run))},
+                  [Sub(keys.agent_results(run), "result", self._on_result, keys.sender_of),
+                   Sub(keys.status(run), "status", self._on_status)])
+        return self
 
     def __exit__(self, *exc) -> None:
         self.close()
@@ -170,18 +145,14 @@ class WorldNode:
     def _on_status(self, msg: dict) -> None:
         self.box.put(("status",), msg)
 
-    def _on_status_reply(self, reply) -> None:
-        if reply.ok is not None:
-            wire.listener("status", self.run, self.drops, self._on_status)(reply.ok)
+    def _ask_status(self) -> None:
+        self.ask(keys.status(self.run), "status", self._on_status, 1.0)
 
-    def _on_alive(self, sample) -> None:
-        import zenoh
-
-        who = keys.parse_alive(str(sample.key_expr))
-        if who is None or who[0] in ("world", "supervisor"):
+    def on_alive(self, who: tuple[str, int], alive: bool) -> None:
+        if who[0] in ("world", "supervisor"):
             return
         name = f"{who[0]} {who[1]}" if who[0] == "agent" else who[0]
-        if sample.kind == zenoh.SampleKind.PUT:
+        if alive:
             if self._deaths.get(who):
                 log.info("%s is back", name)
             self.box.put(("alive",) + who, True)
@@ -191,9 +162,6 @@ class WorldNode:
             if not self._stopping:
                 log.warning("%s died: its liveliness token %s is gone", name, keys.alive(self.run, *who))
             self.box.notify()
-
-    def publish(self, kind: str, **fields: Any) -> None:
-        self._pubs[kind].put(wire.encode(kind, self.run, 0, **fields))
 
     def stop(self, reason: str = "done") -> None:
         """Tell every process the run is over."""
@@ -210,18 +178,17 @@ class WorldNode:
         need = self.members(learner)
 
         def ready(items):
-            if ("stop",) in items:
-                raise Stop(items[("stop",)])
             return True if all(("alive",) + m in items for m in need) else None
 
-        if self.box.wait_for(ready, 0.0):
+        def missing() -> str:
+            return (f"{_names([m for m in need if not self.is_alive(m)])} not alive after {self.swarm.join_timeout:g} s "
+                    f"(no liveliness token under {keys.alive_all(self.run)[:-3]})")
+
+        if self.wait(ready, 0.0):
             return
-        missing = [m for m in need if self.box.get(("alive",) + m) is None]
-        log.info("waiting for %s (liveliness tokens under %s)", _names(missing), keys.alive_all(self.run)[:-3])
-        if self.box.wait_for(ready, self.swarm.join_timeout) is None:
-            missing = [m for m in need if self.box.get(("alive",) + m) is None]
-            raise WorldError(f"{_names(missing)} not alive after {self.swarm.join_timeout:g} s "
-                             f"(no liveliness token under {keys.alive_all(self.run)[:-3]})")
+        log.info("waiting for %s (liveliness tokens under %s)", _names([m for m in need if not self.is_alive(m)]),
+                 keys.alive_all(self.run)[:-3])
+        self.wait(ready, self.swarm.join_timeout, missing, WorldError)
 
     def wait_version(self, newer_than: int = -1) -> dict:
         """The learner's status once its weights version is above `newer_than`."""
@@ -231,10 +198,10 @@ class WorldNode:
             return st if st is not None and st["version"] > newer_than else None
 
         deadline = time.monotonic() + self.swarm.join_timeout
-        st = self.box.wait_for(ready, 0.0)
+        st = self.wait(ready, 0.0)
         while st is None and time.monotonic() < deadline:  # the status may have been published before we joined: ask
-            self.session.get(keys.status(self.run), self._on_status_reply, timeout=1.0)
-            st = self.box.wait_for(ready, min(1.0, max(0.0, deadline - time.monotonic())))
+            self._ask_status()
+            st = self.wait(ready, min(1.0, max(0.0, deadline - time.monotonic())))
         if st is None:
             raise WorldError(f"no weights version above {newer_than} from the learner within {self.swarm.join_timeout:g} s "
                              f"(key {keys.status(self.run)})")
@@ -273,8 +240,6 @@ class WorldNode:
         )
 
         def ready(items):
-            if ("stop",) in items:
-                raise Stop(items[("stop",)])
             for m, count in deaths.items():  # the learner's death loses an update (see _catch_up), not the batch
                 if m[0] == "agent" and self._deaths.get(m, 0) > count:
                     return f"agent {m[1]} died during batch {b} (liveliness token {keys.alive(self.run, *m)} gone)"
@@ -293,7 +258,7 @@ class WorldNode:
                 got.append(r)
             return got if len(got) == self.n else None
 
-        out = self.box.wait_for(ready, self.swarm.batch_timeout)
+        out = self.wait(ready, self.swarm.batch_timeout)
         seconds = time.perf_counter() - start
         if out is None:
             missing = [i for i in range(self.n) if self.box.get(("result", b, i)) is None]
@@ -340,57 +305,49 @@ class WorldNode:
 
     # --------------------------------------------------------------------------- training
 
-    def train(self, cfg, train_set, test_set, test_poses: torch.Tensor, out: Path,
-              stage_of: Callable[[Any, int], int], epoch_generator: Callable[[Any, int], torch.Generator]) -> list[dict[str, Any]]:
-        """The core trainer's schedule through the swarm (cfg: a TrainConfig; its stage_of and epoch_generator
-        are passed in, the arrows point from learner/ to agents/); a test evaluation before and after each epoch."""
+    def train(self, cfg: TrainConfig, train_set: ImageSet, test_set: ImageSet, test_poses: torch.Tensor,
+              out: Path) -> list[dict[str, Any]]:
+        """`maic train`'s schedule (learner/schedule.py) through the swarm, with a test evaluation
+        before the first epoch and after each one, written to swarm_metrics.jsonl."""
         _, _, H, W = train_set.images.shape
         rows: list[dict[str, Any]] = []
         metrics = out / "swarm_metrics.jsonl"
         out.mkdir(parents=True, exist_ok=True)
         metrics.write_text("")
-
-        def test_row(epoch: int, stage: int, extra: dict[str, Any]) -> None:
-            acc, _ = self.evaluate(test_set.images, test_set.labels, test_poses, "greedy", self.swarm.episodes, progress=False)
-            row = {"epoch": epoch, "stage": stage, "version": self.version, **extra, "test_greedy": acc,
-                   **{k: v for k, v in self.stats.summary(self.wcfg.horizon).items() if k != "failures"}}
-            rows.append(row)
-            with open(metrics, "a") as fh:
-                fh.write(json.dumps(row) + "\n")
-            log.info("epoch %d (stage %d): version %d, %stest accuracy %.2f%%", epoch, stage, self.version,
-                     f"train accuracy {100 * extra['train_accuracy']:.2f}%, " if "train_accuracy" in extra else "", 100 * acc)
-
-        test_row(0, 1, {})
+        self._test_row(rows, metrics, test_set, test_poses, 0, 1, {})
         pending: deque[tuple[int, int]] = deque()
         for epoch in range(cfg.epochs):
-            stage = stage_of(cfg, epoch)
-            gen = epoch_generator(cfg, epoch)
-            order = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
-            policy = "uniform" if stage == 1 else "sample"
-            R = cfg.rollouts_in(stage)
             correct, seen = 0.0, 0
             last = time.monotonic()
-            for first in range(0, len(order), cfg.batch_size):
-                idx = order[first : first + cfg.batch_size]
-                B = len(idx)
-                p0 = world.initial_poses(self.wcfg.layout, B * R, self.n, H, W, self.wcfg.window, gen)
+            for batch in epoch_batches(cfg, epoch, len(train_set), H, W):
+                idx, B, stage = batch.image_ids, len(batch.image_ids), batch.stage
                 self._catch_up(pending)
                 labels = train_set.labels[idx]
-                spec = BatchSpec(idx, train_set.images[idx], labels, p0.view(B, R, self.n, 2), policy, "train",
-                                 epoch, stage)
+                spec = BatchSpec(idx, train_set.images[idx], labels, batch.poses0, batch.policy, "train", epoch, stage)
                 lives = self._deaths.get(("learner", 0), 0)  # before the batch: a death during it loses its update
                 res = self.run_batch(spec)
                 pending.append((res.batch, lives))
-                correct += (res.classes.view(B, R) == labels[:, None]).float().mean().item() * B
+                correct += (res.classes.view(B, batch.rollouts) == labels[:, None]).float().mean().item() * B
                 seen += B
                 if time.monotonic() - last > 1.0:
                     last = time.monotonic()
                     log.info("train epoch %d (stage %d): %d/%d images, weights version %d, train accuracy %.2f%%, %.0f episodes/s",
-                             epoch + 1, stage, seen, len(order), self.version, 100 * correct / seen,
+                             epoch + 1, stage, seen, len(train_set), self.version, 100 * correct / seen,
                              self.stats.summary(self.wcfg.horizon)["episodes_per_s"])
             self._catch_up(pending, everything=True)
-            test_row(epoch + 1, stage, {"train_accuracy": correct / max(seen, 1)})
+            self._test_row(rows, metrics, test_set, test_poses, epoch + 1, stage, {"train_accuracy": correct / max(seen, 1)})
         return rows
+
+    def _test_row(self, rows: list[dict[str, Any]], metrics: Path, test_set: ImageSet, test_poses: torch.Tensor,
+                  epoch: int, stage: int, extra: dict[str, Any]) -> None:
+        acc, _ = self.evaluate(test_set.images, test_set.labels, test_poses, "greedy", self.swarm.episodes, progress=False)
+        row = {"epoch": epoch, "stage": stage, "version": self.version, **extra, "test_greedy": acc,
+               **{k: v for k, v in self.stats.summary(self.wcfg.horizon).items() if k != "failures"}}
+        rows.append(row)
+        with open(metrics, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        log.info("epoch %d (stage %d): version %d, %stest accuracy %.2f%%", epoch, stage, self.version,
+                 f"train accuracy {100 * extra['train_accuracy']:.2f}%, " if "train_accuracy" in extra else "", 100 * acc)
 
     def _catch_up(self, pending: deque[tuple[int, int]], everything: bool = False) -> None:
         """Wait until at most `staleness` trained batches (none with `everything`) await the learner.
@@ -404,17 +361,13 @@ class WorldNode:
             oldest, lives = pending[0]
 
             def ready(items):
-                if ("stop",) in items:
-                    raise Stop(items[("stop",)])
                 if self._deaths.get(learner, 0) > lives:  # died since that batch was issued: its update is lost
                     return ("restarted", None)
                 st = items.get(("status",))
                 return ("acked", st) if st is not None and st["batch"] >= oldest else None
 
-            out = self.box.wait_for(ready, self.swarm.update_timeout)
-            if out is None:
-                raise WorldError(f"the learner did not apply batch {oldest} within {self.swarm.update_timeout:g} s "
-                                 f"(key {keys.status(self.run)})")
+            out = self.wait(ready, self.swarm.update_timeout, f"the learner did not apply batch {oldest} within "
+                            f"{self.swarm.update_timeout:g} s (key {keys.status(self.run)})", WorldError)
             how, st = out
             if how == "restarted":
                 self.wait_members()
@@ -439,8 +392,8 @@ class WorldNode:
         self.box.pop(("status",))
         deadline = time.monotonic() + self.swarm.join_timeout
         while time.monotonic() < deadline:
-            self.session.get(keys.status(self.run), self._on_status_reply, timeout=1.0)
-            st = self.box.wait_for(lambda items: items.get(("status",)), 1.0)
+            self._ask_status()
+            st = self.wait(lambda items: items.get(("status",)), 1.0)
             if st is not None:
                 return st
         raise WorldError(f"the learner came back but answered no status query within {self.swarm.join_timeout:g} s "

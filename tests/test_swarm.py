@@ -1,4 +1,4 @@
-"""The distributed swarm (agents/node.py, agents/world_node.py, learner/server.py, deploy/swarm.py).
+"""The distributed swarm (agents/node.py, learner/world_node.py, learner/server.py, deploy/swarm.py).
 
 Equivalence with the vectorized evaluator, replay == the vectorized trainer's gradient, training
 raises accuracy, consensus over the bus, and faults: SIGKILL of an agent (with and without a
@@ -321,7 +321,7 @@ def strong_digraphs(draw) -> Graph:
 @given(st.data())
 def test_consensus_over_the_bus_reaches_the_exact_average(data):
     """Agent nodes on random strongly connected digraphs, each in its own thread, over one Zenoh hub."""
-    from agents.consensus import ratio_consensus
+    from consensus_reference import ratio_consensus
     from agents.node import AgentNode
     from agents.swarm_config import SwarmConfig
     from bus.session import BusConfig, close_session, free_port, open_session
@@ -335,12 +335,12 @@ def test_consensus_over_the_bus_reaches_the_exact_average(data):
         nodes = [AgentNode(i, graph, swarm) for i in range(graph.n)]
         for node in nodes:
             node.session = session
-            node._declare(session)
+            node.declare(session)
         results: dict[int, object] = {}
 
         def run(node):
             try:
-                results[node.i] = node.agree(0, q[node.i])
+                results[node.i] = node.agree(0, q[node.i], swarm.tol, swarm.max_rounds)
             except Exception as exc:  # reported below
                 results[node.i] = exc
 
@@ -353,7 +353,7 @@ def test_consensus_over_the_bus_reaches_the_exact_average(data):
         close_session(session)
     assert all(not isinstance(r, Exception) for r in results.values()), results
     mean = q.double().mean(0)
-    want = ratio_consensus(q.double(), graph.n, graph.edges, tol=1e-6, window=nodes[0].window)
+    want = ratio_consensus(q.double(), graph, tol=1e-6, window=nodes[0].window)
     for i, r in results.items():
         assert r.converged and r.rounds == want.rounds
         assert (r.value - mean).abs().max() < 1e-6

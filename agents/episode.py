@@ -1,0 +1,96 @@
+"""One agent's side of an episode batch: the per-step loop that an agent process drives.
+
+It runs learner/rollout.py's operations in the same order on the rows of one agent, so that the
+swarm computes exactly what the vectorized trainer and evaluator compute (tests/test_swarm.py):
+observe → perceive → step → send the message → choose the action → move. The wait for the
+in-neighbours' messages comes after the next observe and perceive (which need only the pose),
+right before the step that reads them, so that compute hides the latency. How messages travel is
+the caller's: `send` and `receive` (agents/node.py puts them on the bus).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, NamedTuple
+
+import torch
+
+from agents import step as agent_step
+from agents import world
+from agents.net import AgentNet
+
+
+class Trajectory(NamedTuple):
+    q: torch.Tensor  # (G, M) this agent's prediction per episode
+    poses: torch.Tensor  # (T, G, 2) long
+    actions: torch.Tensor  # (T−1, G) long
+    log_prob: torch.Tensor  # (G,) Σ_t log π(a_t); zeros unless recorded
+    exchange_seconds: float  # time spent waiting for in-neighbours' messages
+
+
+def sample_seed(seed: int, batch: int, agent: int) -> int:
+    """Seed of agent `agent`'s action draws in batch `batch` of a run seeded `seed`."""
+    return (seed * 1_000_003 + batch * 7919 + agent) % (2**63)
+
+
+@torch.inference_mode()
+def run_episodes(
+    net: AgentNet,
+    ep: dict,
+    agent: int,
+    mix: torch.Tensor,
+    senders: int,
+    send: Callable[[int, torch.Tensor], None],
+    receive: Callable[[int], torch.Tensor],
+    record: bool,
+) -> Trajectory:
+    """Agent `agent`'s B·R episodes of the world's `episodes` payload `ep` (docs/WIRE.md).
+
+    mix (1, K) averages the K = `senders` in-neighbours' messages; `send(t, m)` publishes this
+    agent's step-t message (G, n_m); `receive(t)` returns the in-neighbours' step-t messages
+    (G, K, n_m); `record` keeps log π of the actions (only the learner needs it).
+    """
+    images, poses0 = ep["images"], ep["poses0"]
+    B, R = poses0.shape[0], poses0.shape[1]
+    G, K = B * R, senders
+    _, _, H, W = images.shape
+    T, f = ep["horizon"], ep["window"]
+    stride = ep["stride"] or f
+    policy = ep["policy"]
+    decide = policy != "uniform"
+    communicate = ep["communicate"] and K > 0
+    gen = torch.Generator().manual_seed(sample_seed(ep["seed"], ep["batch"], agent))
+    image_index = torch.arange(B).repeat_interleave(R)
+    pose = poses0[:, :, agent].reshape(G, 2)
+    uniform = torch.randint(0, net.cfg.actions, (max(T - 1, 0), G), generator=gen) if not decide else None
+
+    state = agent_step.initial_state(G, net.cfg.hidden)
+    inbox = agent_step.zero_inbox(G, K, net.cfg.message)
+    log_prob = torch.zeros(G)
+    poses, taken = [pose], []
+    waited = 0.0
+    percept = agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
+    for t in range(T):
+        if t > 0 and communicate:  # the in-neighbours' step t−1 messages, the only input still missing
+            w0 = time.perf_counter()
+            inbox = receive(t - 1)
+            waited += time.perf_counter() - w0
+        last = t == T - 1  # as in learner/rollout.py: no decision and no message after the last observation
+        out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=communicate and not last)
+        state = out.state
+        if last:
+            break
+        if communicate:
+            send(t, out.message)
+        if decide:
+            a, logp = agent_step.choose(out.logits, policy, gen)
+            if record:
+                log_prob = log_prob + logp
+        else:
+            a = uniform[t]
+        taken.append(a)
+        pose = world.move(pose, a, stride, H, W, f)
+        poses.append(pose)
+        # the next observation depends only on the pose: perceive it while the messages travel
+        percept = agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
+    actions = torch.stack(taken) if taken else torch.zeros(0, G, dtype=torch.long)
+    return Trajectory(agent_step.predict(net, state), torch.stack(poses), actions, log_prob, waited)

@@ -1,0 +1,130 @@
+"""What every maic process does on the bus the same way: one session, publishers and subscribers
+declared from a table, a liveliness token that comes last, a mailbox that callbacks fill and the
+process's thread waits on, and one `wait` that ends the wait when the run says stop.
+
+The world, the agents and the learner subclass BusNode; it knows keys, payload kinds and Zenoh,
+nothing of the model.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any, Callable, Hashable, TypeVar
+
+from bus import keys, wire
+from bus.mailbox import Mailbox
+from bus.session import BusConfig, close_session, open_session
+
+log = logging.getLogger("maic.bus")
+
+T = TypeVar("T")
+
+
+class Stop(Exception):
+    """The world said the run is over (a `control` stop); raised out of every wait."""
+
+
+class BusTimeout(RuntimeError):
+    """A wait ran out; the message names what did not arrive and the key it was expected on."""
+
+
+@dataclass(frozen=True)
+class Pub:
+    """A publisher: payloads of `kind` on `key`. Everything is BLOCK (nothing dropped under load;
+    weights exceed 64 KB and are fragmented); `express` sends at once instead of batching, for the
+    per-step messages on the critical path."""
+
+    key: str
+    express: bool = False
+
+
+@dataclass(frozen=True)
+class Sub:
+    """A subscriber decoding payloads of `kind` on `key` (a key expression) into `handler`;
+    `sender` is the agent id the key names, or a function of the key that finds it."""
+
+    key: str
+    kind: str
+    handler: Callable[[dict], None]
+    sender: int | Callable[[str], int | None] = 0
+
+
+class BusNode:
+    def __init__(self, run: str, bus: BusConfig, role: str, index: int = 0, owner: str = ""):
+        self.run = keys.check_run(run)
+        self.bus = bus
+        self.role, self.index = role, index
+        self.box = Mailbox()
+        self.drops = wire.Drops(owner or role)
+        self.session = None
+        self.pubs: dict[str, Any] = {}
+        self._subs: list[Any] = []
+        self._token = None
+
+    # ------------------------------------------------------------------------------- opening
+
+    def open(self, pubs: dict[str, Pub], subs: list[Sub], queryables: dict[str, Callable] | None = None,
+             alive_history: bool = True, session: Any = None) -> None:
+        """Open the session (or use `session`, several nodes in one process) and declare everything;
+        the liveliness token comes last, so whoever sees it also sees the subscribers before it."""
+        import zenoh
+
+        self.session = s = session if session is not None else open_session(self.bus)
+        block = zenoh.CongestionControl.BLOCK
+        self.pubs = {kind: s.declare_publisher(p.key, congestion_control=block, express=p.express) for kind, p in pubs.items()}
+        self._subs = [s.declare_subscriber(x.key, wire.listener(x.kind, self.run, self.drops, x.handler, x.sender)) for x in subs]
+        self._subs += [s.declare_queryable(key, cb) for key, cb in (queryables or {}).items()]
+        self._subs.append(s.liveliness().declare_subscriber(keys.alive_all(self.run), self._on_alive, history=alive_history))
+        self._token = s.liveliness().declare_token(keys.alive(self.run, self.role, self.index))
+
+    def close(self) -> None:
+        if self.drops.total:
+            log.warning("%s: %s", self.drops.owner, self.drops.summary())
+        close_session(self.session)
+        self.session = None
+
+    # ----------------------------------------------------------------------------- traffic
+
+    def publish(self, kind: str, **fields: Any) -> None:
+        self.pubs[kind].put(wire.encode(kind, self.run, self.index, **fields))
+
+    def ask(self, key: str, kind: str, handler: Callable[[dict], None], timeout: float) -> None:
+        """Query `key` (a queryable of another process) and hand each decoded reply to `handler`."""
+        listen = wire.listener(kind, self.run, self.drops, handler)
+        self.session.get(key, lambda reply: listen(reply.ok) if reply.ok is not None else None, timeout=timeout)
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        who = keys.parse_alive(str(sample.key_expr))
+        if who is not None:
+            self.on_alive(who, sample.kind == zenoh.SampleKind.PUT)
+
+    def on_alive(self, who: tuple[str, int], alive: bool) -> None:
+        """A process's liveliness token appeared or went: ("alive", role, i) in the mailbox while it lives."""
+        if alive:
+            self.box.put(("alive",) + who, True)
+        else:
+            self.box.pop(("alive",) + who)
+            self.box.notify()
+
+    def is_alive(self, who: tuple[str, int]) -> bool:
+        return self.box.get(("alive",) + who) is not None
+
+    # ------------------------------------------------------------------------------ waiting
+
+    def wait(self, ready: Callable[[dict[Hashable, Any]], T | None], timeout: float,
+             what: str | Callable[[], str] | None = None, error: type[Exception] = BusTimeout) -> T | None:
+        """`ready(items)` once it returns something, under the mailbox's lock; raises Stop when the
+        run is over. On timeout: `error(what)` (`what` may be a function, called then, to name what
+        is still missing), or None when `what` is None."""
+
+        def guarded(items):
+            if ("stop",) in items:
+                raise Stop(items[("stop",)])
+            return ready(items)
+
+        out = self.box.wait_for(guarded, timeout)
+        if out is None and what is not None:
+            raise error(what() if callable(what) else what)
+        return out
