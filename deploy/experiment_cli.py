@@ -9,8 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from learner.experiments import EXPERIMENTS
-from learner.experiments.common import BUDGET_NAMES
+from deploy.experiments import EXPERIMENTS
+from deploy.experiments.common import BUDGET_NAMES
 
 
 def add_commands(sub, eval_flags=None) -> None:
@@ -32,8 +32,8 @@ def add_commands(sub, eval_flags=None) -> None:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from learner.experiments import cost
-    from learner.experiments.runner import default_out, estimate, run_experiment
+    from deploy.experiments import cost
+    from deploy.experiments.runner import default_out, estimate, run_experiment
 
     names = EXPERIMENTS if args.name == "all" else (args.name,)
     if args.device.startswith("cuda"):
@@ -45,7 +45,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         budget = args.budget
         if args.layout:
             from agents.world import LAYOUTS, parse_layout
-            from learner.experiments import get
+            from deploy.experiments import get
 
             if parse_layout(args.layout) is not None:  # raises on nonsense; explicit poses fix N
                 raise ValueError(f"--layout {args.layout!r}: experiments take a named layout ({', '.join(LAYOUTS)})")

@@ -1,8 +1,9 @@
 """Shared fixtures of the core test suite.
 
-MNIST comes from $MAIC_DATA_DIR (falling back to ../shared/data beside the repository, the layout
-of the development machines), read with download=False: tests that need it are skipped, with the
-reason, when it is absent, and nothing is ever downloaded.
+MNIST is found where the CLI looks for it ($MAIC_DATA_DIR, else the download cache
+~/.cache/maic/data) and read with download=False: nothing is ever downloaded, and a test that
+needs MNIST fails, saying how to point at it, when it is absent (a skip would hide that the
+suite did not run).
 """
 from __future__ import annotations
 
@@ -12,9 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from agents.data import ImageSet, load_dataset
-
-REPO = Path(__file__).resolve().parents[1]
+from agents.data import ImageSet, data_dir, load_dataset
 
 # One torch thread unless MAIC_TEST_THREADS says otherwise: the development machines have two
 # cores shared by several jobs, and two spinning OpenMP threads there run the training tests up to
@@ -22,17 +21,15 @@ REPO = Path(__file__).resolve().parents[1]
 torch.set_num_threads(int(os.environ.get("MAIC_TEST_THREADS") or 1))
 
 
-def _mnist_dir() -> Path:
-    explicit = os.environ.get("MAIC_DATA_DIR")
-    return Path(explicit).expanduser() if explicit else REPO.parent / "shared" / "data"
-
-
 @pytest.fixture(scope="session")
 def mnist_dir() -> Path:
-    where = _mnist_dir()
+    """The folder holding MNIST/raw, as `maic --data-dir` would take it."""
+    where = data_dir()
     raw = where / "MNIST" / "raw"
     if not raw.is_dir():
-        pytest.skip(f"MNIST not found: no {raw} (set MAIC_DATA_DIR to a folder holding MNIST/raw)")
+        pytest.fail(f"MNIST not found: no {raw}. Set MAIC_DATA_DIR to a folder holding MNIST/raw "
+                    "(torchvision's layout), or download it once with `maic train` (it caches under "
+                    "~/.cache/maic/data).", pytrace=False)
     return where
 
 

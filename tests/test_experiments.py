@@ -1,4 +1,4 @@
-"""`maic experiment` (learner/experiments/, deploy/experiment_cli.py) at the smoke budget.
+"""`maic experiment` (deploy/experiments/, deploy/experiment_cli.py) at the smoke budget.
 
 Every experiment runs once, tiny, on the first images of MNIST: its run folder must hold its
 PNG figures and a results table (Markdown and CSV) with the expected rows and columns. Then the
@@ -9,26 +9,21 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 from pathlib import Path
 
 import pytest
 import torch
 
-from agents.config import WorldConfig
+from agents.config import ModelConfig, WorldConfig
 from agents.data import load_dataset
 from agents.net import AgentNet
-from agents.config import ModelConfig
+from deploy.experiments import EXPERIMENTS, common, get, masks
+from deploy.experiments.runner import estimate, run_experiment
+from deploy.experiments.table import Table, to_markdown, write
 from deploy.show import seen_mask
 from learner.evaluate import eval_poses
-from learner.experiments import EXPERIMENTS, common, get, masks
-from learner.experiments.runner import estimate, run_experiment
-from learner.experiments.table import Table, to_markdown, write
 from learner.rollout import rollout
-
-DATA = os.environ.get("MAIC_DATA_DIR", "/work/shared/data")
-needs_mnist = pytest.mark.skipif(not (Path(DATA) / "MNIST" / "raw").is_dir(), reason=f"MNIST not under {DATA}")
 
 ACCURACY = ("random_walk", "policy")
 # experiment -> (figures, CSV columns, number of rows)
@@ -51,10 +46,10 @@ def one_thread():
 
 
 @pytest.fixture(scope="module")
-def data():
+def data(mnist_dir):
     # the smoke budgets use the first few hundred images; the first 1,000 give the same runs
-    train = load_dataset("mnist", True, DATA, download=False).subset(1000)
-    test = load_dataset("mnist", False, DATA, download=False).subset(1000)
+    train = load_dataset("mnist", True, mnist_dir, download=False).subset(1000)
+    test = load_dataset("mnist", False, mnist_dir, download=False).subset(1000)
     return train, test
 
 
@@ -81,7 +76,6 @@ def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
 # ------------------------------------------------------------------------- every experiment
 
 
-@needs_mnist
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_smoke_run_writes_figures_and_table(name, data, runs):
     out = smoke(name, data, runs)
@@ -108,7 +102,6 @@ def test_smoke_run_writes_figures_and_table(name, data, runs):
         assert (out / "cells" / cell.name / "result.json").is_file()
 
 
-@needs_mnist
 def test_sweep_grid_and_undefined_error_reduction(data, runs):
     _, rows = read_csv(smoke("sweep", data, runs) / "results.csv")
     sweep = get("sweep")
@@ -121,7 +114,6 @@ def test_sweep_grid_and_undefined_error_reduction(data, runs):
             assert r["error_reduction"] != "" or float(r["random_walk"]) == 100.0
 
 
-@needs_mnist
 def test_agents_share_the_cells_where_the_graphs_coincide(data, runs):
     _, rows = read_csv(smoke("agents", data, runs) / "results.csv")
     cell = {(r["graph"], int(r["agents"])): r["cell"] for r in rows}
@@ -129,7 +121,6 @@ def test_agents_share_the_cells_where_the_graphs_coincide(data, runs):
     assert cell[("directed-ring", 3)] == "directed-ring_N3"
 
 
-@needs_mnist
 def test_generalization_compares_fixed_and_range_trained_models(data, runs):
     out = smoke("generalization", data, runs)
     _, rows = read_csv(out / "results.csv")
@@ -146,7 +137,6 @@ def test_generalization_compares_fixed_and_range_trained_models(data, runs):
 # ----------------------------------------------------------------------------------- resume
 
 
-@needs_mnist
 def test_resume_recomputes_only_the_missing_cell(data, runs, tmp_path):
     original = smoke("communication", data, runs)
     out = tmp_path / "communication"
@@ -177,12 +167,11 @@ def test_resume_recomputes_only_the_missing_cell(data, runs, tmp_path):
     assert strip(read_csv(out / "results.csv")[1]) == strip(read_csv(original / "results.csv")[1])
 
 
-@needs_mnist
-def test_parallel_cells_give_the_sequential_results(data, runs, tmp_path):
+def test_parallel_cells_give_the_sequential_results(data, runs, tmp_path, mnist_dir):
     """--jobs 2: two worker processes, each loading the data itself, train what one process trains."""
     sequential = smoke("communication", data, runs)
     out = tmp_path / "communication"
-    outcome = run_experiment("communication", "smoke", out, data_dir=DATA, jobs=2)
+    outcome = run_experiment("communication", "smoke", out, data_dir=str(mnist_dir), jobs=2)
     assert sorted(outcome.computed) == ["with_messages", "without_messages"] and outcome.skipped == []
     for cell in outcome.computed:
         ours = json.loads((out / "cells" / cell / "result.json").read_text())
@@ -191,10 +180,9 @@ def test_parallel_cells_give_the_sequential_results(data, runs, tmp_path):
             assert ours[key] == theirs[key], (cell, key)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "train_seconds"} for r in rows]  # noqa: E731
     assert strip(read_csv(out / "results.csv")[1]) == strip(read_csv(sequential / "results.csv")[1])
-    assert run_experiment("communication", "smoke", out, data_dir=DATA, jobs=2).skipped == outcome.computed
+    assert run_experiment("communication", "smoke", out, data_dir=str(mnist_dir), jobs=2).skipped == outcome.computed
 
 
-@needs_mnist
 def test_a_run_folder_refuses_other_settings(data, runs, tmp_path):
     out = tmp_path / "communication"
     shutil.copytree(smoke("communication", data, runs), out)
@@ -243,21 +231,19 @@ def test_error_reduction_and_tables(tmp_path):
     assert path.read_text().splitlines() == ["a,b", "x,12.3450", "y,"]
 
 
-@needs_mnist
-def test_cli(tmp_path, capsys, monkeypatch):
+def test_cli(tmp_path, capsys, monkeypatch, mnist_dir):
     from deploy.cli import main
 
     assert main(["experiment", "all", "--estimate"]) == 0
     assert len(capsys.readouterr().out.splitlines()) == len(EXPERIMENTS)
-    monkeypatch.setenv("MAIC_DATA_DIR", DATA)
+    monkeypatch.setenv("MAIC_DATA_DIR", str(mnist_dir))
     assert main(["experiment", "messages", "--budget", "smoke", "--out", str(tmp_path / "m")]) == 0
     assert capsys.readouterr().out.strip() == str(tmp_path / "m" / "results.md")
     assert (tmp_path / "m" / "messages_tsne.png").is_file()
 
 
-@needs_mnist
 def test_the_cnn_resumes_exactly(data, tmp_path):
-    from learner.experiments import cnn
+    from deploy.experiments import cnn
 
     train, test = data
     cfg = common.cell_config(common.Smoke(), 10, agents=2, window=2, horizon=4)
@@ -269,12 +255,11 @@ def test_the_cnn_resumes_exactly(data, tmp_path):
     assert 0.0 < resumed["test_seen_fraction"] < 0.1  # 2 agents × 4 windows of 2×2 pixels: at most 32 of 784
 
 
-@needs_mnist
-def test_layout_flag_sets_every_cells_starts(tmp_path, capsys, monkeypatch):
+def test_layout_flag_sets_every_cells_starts(tmp_path, capsys, monkeypatch, mnist_dir):
     """--layout corners: every cell trains from the paper's corner starts, in its own run folder."""
     from deploy.cli import main
 
-    monkeypatch.setenv("MAIC_DATA_DIR", DATA)
+    monkeypatch.setenv("MAIC_DATA_DIR", str(mnist_dir))
     monkeypatch.chdir(tmp_path)
     assert main(["experiment", "communication", "--budget", "smoke", "--layout", "corners"]) == 0
     out = tmp_path / "runs" / "experiments" / "communication-smoke-corners"

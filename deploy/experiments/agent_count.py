@@ -6,11 +6,9 @@ cells are trained once and reported for both graphs.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from learner.experiments import common, figures
-from learner.experiments.runner import Cell, Context, Report
-from learner.experiments.table import Table
+from deploy.experiments import common, figures
+from deploy.experiments.runner import Cell, Context, Report
+from deploy.experiments.table import Table
 
 TITLE = "agents: accuracy vs the number of agents, complete graph and directed ring (Fig. 8)"
 COUNTS = (1, 2, 3, 4, 5, 6)
@@ -19,33 +17,8 @@ SETTINGS = dict(window=4, horizon=4)
 PAPER_ROLLOUTS = 25
 
 
-@dataclass(frozen=True)
-class Quick(common.Quick):
-    """About 20 min on one core by cost.py (N_r=1 runs about 1.8 times slower per episode than
-    the model says): 10 cells (Σ N = 39 agents) × 45,000 images × 4 walk epochs at N_r=1 and lr
-    3e-3, then 1 policy epoch at N_r=4, T=4, 5,000 test images. Sized like the sweep's quick
-    budget, for the same reason: many cells, few updates each (docs/EXPERIMENTS.md). The first
-    quick budget (15,000 images, 4 + 3 epochs at N_r=4, lr 1e-3) gave 68.06% / 72.44% (walk /
-    policy) at N=2 where a 60,000-image run gets 86.88% / 92.40% (generalization)."""
-
-    epochs_walk: int = 4
-    epochs_policy: int = 1
-    rollouts: int = 4
-    rollouts_walk: int = 1
-    lr: float = 3e-3
-    train_subset: int = 45000
-    test_subset: int = 5000
-
-
-@dataclass(frozen=True)
-class Smoke(common.Smoke):
-    """Ten cells of up to six agents: fewer images than the other smoke runs."""
-
-    train_subset: int = 128
-    test_subset: int = 100
-
-
-BUDGETS = {"smoke": Smoke(), "quick": Quick(), "paper": common.Paper()}
+# ten cells, Σ N = 39 agents: 45,000 images, 4 walk epochs fit the quick half hour
+BUDGETS = {"smoke": common.ManySmoke(), "quick": common.ManyCells(train_subset=45000), "paper": common.Paper()}
 
 
 def cell_name(graph: str, agents: int) -> str:

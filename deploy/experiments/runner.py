@@ -25,10 +25,10 @@ from typing import Any, Callable
 import torch
 
 from agents.data import ImageSet, load_dataset
+from deploy.experiments import cost, table as tables
+from deploy.experiments.common import Budget
 from learner import checkpoint, metrics
 from learner.config import TrainConfig
-from learner.experiments import cost, table as tables
-from learner.experiments.common import Budget
 from learner.train import Run, prepare, train
 
 RESULT = "result.json"
@@ -189,7 +189,7 @@ _worker: Context | None = None
 def _start_worker(name: str, plan: Budget, out: Path, device: str, threads: int, data_dir: str) -> None:
     """Worker initializer: its own data and Context, so only a cell index crosses the pipe."""
     global _worker
-    from learner.experiments import get
+    from deploy.experiments import get
 
     if threads > 0:
         torch.set_num_threads(threads)
@@ -199,7 +199,7 @@ def _start_worker(name: str, plan: Budget, out: Path, device: str, threads: int,
 
 
 def _run_in_worker(index: int) -> str:
-    from learner.experiments import get
+    from deploy.experiments import get
 
     assert _worker is not None, "worker not initialised"
     cells = get(_worker.name).cells(_worker.budget)
@@ -242,7 +242,7 @@ def resolve_budget(module: Any, budget: str | Budget) -> Budget:
 
 def estimate(name: str, budget: str | Budget = "quick") -> float:
     """Estimated seconds of the whole experiment on one CPU core (cost.py's model)."""
-    from learner.experiments import get
+    from deploy.experiments import get
 
     module = get(name)
     return sum(c.seconds() for c in module.cells(resolve_budget(module, budget)))
@@ -261,7 +261,7 @@ def run_experiment(
 ) -> Outcome:
     """Run (or finish) experiment `name` into `out`; the data sets may be passed in preloaded.
     `jobs` > 1 trains pending cells in that many processes (they load the data themselves)."""
-    from learner.experiments import get
+    from deploy.experiments import get
 
     module = get(name)
     plan = resolve_budget(module, budget)

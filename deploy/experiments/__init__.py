@@ -24,4 +24,4 @@ EXPERIMENTS = tuple(MODULES)
 def get(name: str) -> ModuleType:
     if name not in MODULES:
         raise ValueError(f"unknown experiment {name!r}; choose one of {', '.join(EXPERIMENTS)}")
-    return import_module(f"learner.experiments.{MODULES[name]}")
+    return import_module(f"deploy.experiments.{MODULES[name]}")

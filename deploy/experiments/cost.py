@@ -19,7 +19,7 @@ POLICY_SLOWDOWN = 2.2
 EVAL_AGENT_STEPS_PER_S = 10_000 * 2 * 7
 EVAL_POLICIES_PER_EPOCH = 3  # greedy, sample, uniform (learner.train.evaluate_all)
 EPOCH_OVERHEAD_S = 0.5  # two checkpoints and accuracy.png
-# the centralized CNN (learner/experiments/cnn.py), forward + backward, one core
+# the centralized CNN (deploy/experiments/cnn.py), forward + backward, one core
 CNN_IMAGES_PER_S = 2500
 
 

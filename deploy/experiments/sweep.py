@@ -7,11 +7,9 @@ reduction is undefined (n/a).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from learner.experiments import common, figures
-from learner.experiments.runner import Cell, Context, Report
-from learner.experiments.table import Table
+from deploy.experiments import common, figures
+from deploy.experiments.runner import Cell, Context, Report
+from deploy.experiments.table import Table
 
 TITLE = "sweep: accuracy over f x T, random walk vs policy (Fig. 3, Fig. 4)"
 WINDOWS = (2, 4, 6, 8)
@@ -20,35 +18,8 @@ AGENTS = 2
 PAPER_ROLLOUTS = 30
 
 
-@dataclass(frozen=True)
-class Quick(common.Quick):
-    """About 26 min on one core by cost.py (at 1,500 images/s for f=4, T=7, N=2, N_r=4; N_r=1 runs
-    about 1.8 times slower per episode than that model says): 20 cells × 48,000 images × 4 walk
-    epochs at N_r=1 and lr 3e-3, then 1 policy epoch at N_r=4 (T=1: walk only); 5,000 test images.
-
-    Measured on the f=2, T=9 cell (stage 1 only, 4 epochs, test accuracy of random walks): 12,000
-    images at N_r=4 and lr 1e-3 gave 43.1%, at lr 3e-3 56.5%, at lr 1e-2 58.2%; 48,000 images at
-    N_r=1 and lr 3e-3 67.5% for 1.8 times the time. With twenty cells, each gets few updates, so
-    distinct images and a larger step matter most (docs/CHOICES.md)."""
-
-    epochs_walk: int = 4
-    epochs_policy: int = 1
-    rollouts: int = 4
-    rollouts_walk: int = 1
-    lr: float = 3e-3
-    train_subset: int = 48000
-    test_subset: int = 5000
-
-
-@dataclass(frozen=True)
-class Smoke(common.Smoke):
-    """Twenty cells: fewer images than the other experiments' smoke runs, to stay within seconds."""
-
-    train_subset: int = 128
-    test_subset: int = 100
-
-
-BUDGETS = {"smoke": Smoke(), "quick": Quick(), "paper": common.Paper()}
+# 48,000 images, 4 walk epochs: the twenty cells fit the quick half hour
+BUDGETS = {"smoke": common.ManySmoke(), "quick": common.ManyCells(train_subset=48000), "paper": common.Paper()}
 
 
 def cell_name(window: int, horizon: int) -> str:

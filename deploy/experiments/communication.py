@@ -3,11 +3,9 @@ agents that do not (they still average their predictions at the end); N=2, f=4, 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from learner.experiments import common, figures
-from learner.experiments.runner import Cell, Context, Report
-from learner.experiments.table import Table
+from deploy.experiments import common, figures
+from deploy.experiments.runner import Cell, Context, Report
+from deploy.experiments.table import Table
 
 TITLE = "communication: with and without messages during the horizon (Fig. 7)"
 SETTINGS = dict(agents=2, graph="complete", window=4, horizon=6)
@@ -15,19 +13,10 @@ PAPER_ROLLOUTS = 40
 VARIANTS = (("with_messages", True), ("without_messages", False))
 
 
-@dataclass(frozen=True)
-class Quick(common.Quick):
-    """About 22 min on one core by cost.py: 2 cells × 30,000 images × (6 walk + 4 policy epochs)
-    × N_r=10 (the paper's 40 would be four times that) at N·T=12; all 10,000 test images."""
-
-    epochs_walk: int = 6
-    epochs_policy: int = 4
-    rollouts: int = 10
-    train_subset: int = 30000
-    test_subset: int = 0
-
-
-BUDGETS = {"smoke": common.Smoke(), "quick": Quick(), "paper": common.Paper()}
+# two cells on 30,000 images at N_r=10 (the paper's 40 would take four times as long)
+BUDGETS = {"smoke": common.Smoke(),
+           "quick": common.Quick(epochs_walk=6, epochs_policy=4, rollouts=10, train_subset=30000, test_subset=0),
+           "paper": common.Paper()}
 
 
 def cells(budget: common.Budget) -> list[Cell]:

@@ -8,16 +8,14 @@ fixed-size model, one trained with T (or N) drawn per batch from a range (`--hor
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from agents.config import WorldConfig
 from agents.graph import load_graph
+from deploy.experiments import common, cost, figures
+from deploy.experiments.runner import Cell, Context, Report
+from deploy.experiments.table import Table
 from learner.evaluate import evaluate
-from learner.experiments import common, cost, figures
-from learner.experiments.runner import Cell, Context, Report
-from learner.experiments.table import Table
 from learner.train import Run, span
 
 TITLE = "generalization: trained with T1 run with T2 > T1; trained with 3 agents run with 2 and 4"
@@ -35,23 +33,10 @@ AGENTS_RANGE_CELL = dict(AGENTS_CELL, agents=AGENTS_RANGE[1], agents_min=AGENTS_
 POLICIES = (("uniform", "random_walk"), ("greedy", "policy"))
 
 
-@dataclass(frozen=True)
-class Quick(common.Quick):
-    """About 15 min on one core by cost.py, 25 in practice (N_r=1 runs about 1.8 times slower per
-    episode than the model says): 4 cells × 60,000 images × 6 walk epochs at N_r=1 and lr 3e-3, then 2 policy
-    epochs at N_r=4 (the sweep's recipe), at mean N·T = 8, 14, 12 and 14; then 7 evaluations each
-    on 5,000 test images."""
-
-    epochs_walk: int = 6
-    epochs_policy: int = 2
-    rollouts: int = 4
-    rollouts_walk: int = 1
-    lr: float = 3e-3
-    train_subset: int = 0
-    test_subset: int = 5000
-
-
-BUDGETS = {"smoke": common.Smoke(), "quick": Quick(), "paper": common.Paper()}
+# four cells and seven evaluations each: every image, 6 walk and 2 policy epochs fit the quick half hour
+BUDGETS = {"smoke": common.Smoke(),
+           "quick": common.ManyCells(epochs_walk=6, epochs_policy=2, train_subset=0),
+           "paper": common.Paper()}
 
 
 def accuracies(run: Run, wcfg: WorldConfig, agents: int, mix: torch.Tensor) -> dict[str, float]:

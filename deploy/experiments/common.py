@@ -1,10 +1,10 @@
-"""What every experiment shares: the recommended training settings and the three budgets.
+"""What every experiment shares: the recommended training settings and the budgets.
 
 `recommended()` is the one place the experiments take their training settings from, so a better
 default (reward, baseline, layout) changes every experiment at once. A budget sizes every cell
-(one training run) of an experiment; each experiment may subclass `Quick` with numbers that fit
-its number of cells into about 30 minutes of one CPU core (learner/experiments/cost.py says how
-the estimates in the docstrings are computed).
+(one training run) of an experiment; each experiment's quick budget is `Quick` (or, with many
+cells, `ManyCells`) with the sizes that fit its cells into about half an hour of one CPU core
+(cost.py estimates it; docs/EXPERIMENTS.md lists the estimates).
 """
 from __future__ import annotations
 
@@ -69,13 +69,8 @@ class Smoke(Budget):
 
 @dataclass(frozen=True)
 class Quick(Budget):
-    """Base of the experiments' quick budgets: about 20-25 minutes of one CPU core per experiment.
-
-    Each experiment subclasses it with the subset, epochs and N_r that fit its cells into that
-    time; the subclass's docstring gives the estimate of cost.py (stage 1 at 1,500 images/s for
-    f=4, T=7, N=2, N_r=4, scaling with N_r·N·T; stage 2 2.2 times slower; evaluation ~140,000
-    agent-steps/s). On a busy machine expect up to twice that.
-    """
+    """Base of the experiments' quick budgets: a first look in about half an hour of one CPU core
+    per experiment. Each experiment sets the subset, epochs and N_r that fit its cells."""
 
     name: str = "quick"
     epochs_walk: int = 4
@@ -89,11 +84,34 @@ class Quick(Budget):
 
 
 @dataclass(frozen=True)
+class ManyCells(Quick):
+    """The quick recipe of the experiments with many cells (sweep, agents, generalization): each
+    cell gets few updates, so stage 1 sees many distinct images once (N_r=1; more rollouts of one
+    image mostly repeat its windows) with a larger step (lr 3e-3), then one short policy stage at
+    N_r=4 (docs/CHOICES.md, "Rollouts" and "Learning rates"). Experiments set the image count and
+    the epochs that fit their cells."""
+
+    epochs_walk: int = 4
+    epochs_policy: int = 1
+    rollouts: int = 4
+    rollouts_walk: int = 1
+    lr: float = 3e-3
+    test_subset: int = 5000
+
+
+@dataclass(frozen=True)
+class ManySmoke(Smoke):
+    """The smoke budget of the experiments with many cells: fewer images, to stay within seconds."""
+
+    train_subset: int = 128
+    test_subset: int = 100
+
+
+@dataclass(frozen=True)
 class Paper(Budget):
     """The paper's protocol: each experiment's N_r, 30 random-walk then 20 policy epochs, batch 64,
-    all 60,000 training and 10,000 test images. Meant for `--device cuda`: on one CPU core cost.py
-    estimates sweep 87 h, agents 58 h, communication 14 h, generalization 9 h, messages 6 h,
-    baselines 1.4 h."""
+    all 60,000 training and 10,000 test images. Meant for `--device cuda`: on one CPU core it takes
+    hours to days per experiment (`maic experiment all --budget paper --estimate`)."""
 
     name: str = "paper"
     epochs_walk: int = 30

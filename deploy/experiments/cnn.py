@@ -15,9 +15,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from deploy.experiments import masks
 from learner import checkpoint, metrics
 from learner.config import TrainConfig
-from learner.experiments import masks
 
 
 class MaskedCNN(nn.Module):

@@ -8,32 +8,19 @@ distributed model's random-walk evaluation used.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from learner.experiments import cnn, common, cost, figures, masks
-from learner.experiments.runner import Cell, Context, Report
-from learner.experiments.table import Table
+from deploy.experiments import cnn, common, cost, figures, masks
+from deploy.experiments.runner import Cell, Context, Report
+from deploy.experiments.table import Table
 
 TITLE = "baselines: centralized CNN on the masked image vs random walk vs policy (Fig. 5, Fig. 6)"
 SETTINGS = dict(agents=2, graph="complete", window=2, horizon=4)
 PAPER_ROLLOUTS = 10
 
 
-@dataclass(frozen=True)
-class Quick(common.Quick):
-    """About 23 min on one core by cost.py: the distributed model on all 60,000 images × (8 walk +
-    5 policy epochs) × the paper's N_r=10 at N·T=8 (~19 min), the CNN on 60,000 masked images ×
-    10 epochs (~4 min); all 10,000 test images."""
-
-    epochs_walk: int = 8
-    epochs_policy: int = 5
-    rollouts: int = 10
-    train_subset: int = 0
-    test_subset: int = 0
-    cnn_epochs: int = 10
-
-
-BUDGETS = {"smoke": common.Smoke(), "quick": Quick(), "paper": common.Paper()}
+# the distributed model on every image at the paper's N_r=10, and the CNN for 10 epochs
+BUDGETS = {"smoke": common.Smoke(),
+           "quick": common.Quick(epochs_walk=8, epochs_policy=5, rollouts=10, train_subset=0, test_subset=0, cnn_epochs=10),
+           "paper": common.Paper()}
 
 
 def cells(budget: common.Budget) -> list[Cell]:

@@ -6,14 +6,13 @@ leave-one-out 5-NN accuracy of the label from the messages themselves.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 
 import torch
 
+from deploy.experiments import common, embed, figures
+from deploy.experiments.runner import Cell, Context, Report
+from deploy.experiments.table import Table
 from learner.evaluate import eval_poses
-from learner.experiments import common, embed, figures
-from learner.experiments.runner import Cell, Context, Report
-from learner.experiments.table import Table
 from learner.rollout import rollout
 from learner.train import Run
 
@@ -25,19 +24,10 @@ AGENT = 0
 EMBEDDING = "embedding.json"
 
 
-@dataclass(frozen=True)
-class Quick(common.Quick):
-    """About 20 min on one core by cost.py: one cell on all 60,000 images × (6 walk + 4 policy
-    epochs) × N_r=8 at N·T=14, all 10,000 test images; t-SNE of 500 trajectories (seconds)."""
-
-    epochs_walk: int = 6
-    epochs_policy: int = 4
-    rollouts: int = 8
-    train_subset: int = 0
-    test_subset: int = 0
-
-
-BUDGETS = {"smoke": common.Smoke(), "quick": Quick(), "paper": common.Paper()}
+# one cell: every image at N_r=8; the t-SNE of 500 trajectories takes seconds
+BUDGETS = {"smoke": common.Smoke(),
+           "quick": common.Quick(epochs_walk=6, epochs_policy=4, rollouts=8, train_subset=0, test_subset=0),
+           "paper": common.Paper()}
 
 
 @torch.no_grad()
