@@ -466,3 +466,26 @@ def test_task_bad_arguments():
         env.step({a: {"move": 0} for a in env.agents})
     with pytest.raises(ValueError, match="not a class"):
         env.step({a: _act(vote=10) for a in env.agents})
+
+
+def test_ippo_example_trains_a_few_iterations(mnist_dir, monkeypatch, tmp_path):
+    """examples/ippo.py runs end to end on the task (tiny budget) and reports a test accuracy."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from agents import env as env_module
+
+    monkeypatch.setenv("MAIC_DATA_DIR", str(mnist_dir))
+    env_module._images.cache_clear()
+    path = Path(__file__).resolve().parents[1] / "examples" / "ippo.py"
+    spec = importlib.util.spec_from_file_location("maic_example_ippo", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "ippo.json"
+    result = module.main(["--iterations", "2", "--num-envs", "64", "--hidden", "32", "--update-epochs", "1",
+                          "--train-subset", "500", "--eval-images", "200", "--json", str(out)])
+    assert result["iterations"] == 2 and result["episodes"] == 128 and result["eval_images"] == 200
+    assert 0.0 <= result["test_accuracy"] <= 1.0
+    saved = json.loads(out.read_text())
+    assert saved["result"] == result and saved["log"][0]["iteration"] == 1
