@@ -49,6 +49,7 @@ def run_episodes(
     agent's step-t message (G, n_m); `receive(t)` returns the in-neighbours' step-t messages
     (G, K, n_m); `record` keeps log π of the actions (only the learner needs it).
     """
+    # long because: the same loop, in the same order, as learner/rollout.py's; kept whole to compare
     images, poses0 = ep["images"], ep["poses0"]
     B, R = poses0.shape[0], poses0.shape[1]
     G, K = B * R, senders

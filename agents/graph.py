@@ -234,6 +234,7 @@ def _is_int(x: Any) -> bool:
 
 
 def _parse_json(text: str, source: str) -> Graph:
+    # long because: one check per field of the JSON graph format, each with its own one-line error
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:

@@ -110,8 +110,5 @@ class AgentNet(nn.Module):
         self.policy = _mlp(n, n, cfg.actions)
         self.predict = _mlp(n, n, cfg.classes)
 
-    def module_groups(self) -> dict[str, list[str]]:
-        return {"perception": list(PERCEPTION_MODULES), "decision": list(DECISION_MODULES)}
-
     def parameters_of(self, names: tuple[str, ...] | list[str]) -> list[nn.Parameter]:
         return [p for name in names for p in getattr(self, name).parameters()]

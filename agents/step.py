@@ -52,9 +52,9 @@ def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool 
     in advance (random walks, replay) computes it for all T steps in one batch.
     """
     b_lam = torch.cat([net.features(obs), net.pose(pose)], dim=1)
-    cells = (net.belief, net.decision) if decide else (net.belief,)
     if not decide:
         return F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
+    cells = (net.belief, net.decision)
     weight = torch.cat([cell.percept_weight for cell in cells], dim=0)
     bias = torch.cat([cell.bias for cell in cells], dim=0)
     return F.linear(b_lam, weight, bias)

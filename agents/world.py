@@ -12,7 +12,6 @@ import torch
 
 # Action indices; the motion table holds (dy, dx) per action in units of the stride.
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
-ACTION_NAMES = ("up", "down", "left", "right")
 _MOVES = torch.tensor([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=torch.long)
 
 LAYOUTS = ("inner", "inner-random", "centre", "corners", "spread", "random")
@@ -63,6 +62,16 @@ def parse_layout(layout: str) -> list[tuple[int, int]] | None:
     return [(p[0], p[1]) for p in poses]
 
 
+def _explicit_poses(poses: list[tuple[int, int]], agents: int, hi_y: int, hi_x: int) -> torch.Tensor:
+    """A 'y,x;y,x' layout as (agents, 2), refused unless it names one pose per agent, all inside."""
+    if len(poses) != agents:
+        raise ValueError(f"initial layout lists {len(poses)} poses for {agents} agents")
+    for y, x in poses:
+        if not (0 <= y <= hi_y and 0 <= x <= hi_x):
+            raise ValueError(f"initial pose ({y},{x}) is outside 0..{hi_y} x 0..{hi_x}")
+    return torch.tensor(poses, dtype=torch.long)
+
+
 def initial_poses(
     layout: str,
     count: int,
@@ -84,18 +93,13 @@ def initial_poses(
       random        uniform over the whole image, per episode
     The central box is the middle 20/28 of each side (MNIST's digit box).
     """
+    # long because: one short branch per named layout, listed together as the docstring lists them
     hi_y, hi_x = height - window, width - window
     if hi_y < 0 or hi_x < 0:
         raise ValueError(f"window {window} does not fit in a {height}x{width} image")
     explicit = parse_layout(layout)
     if explicit is not None:
-        if len(explicit) != agents:
-            raise ValueError(f"initial layout lists {len(explicit)} poses for {agents} agents")
-        for y, x in explicit:
-            if not (0 <= y <= hi_y and 0 <= x <= hi_x):
-                raise ValueError(f"initial pose ({y},{x}) is outside 0..{hi_y} x 0..{hi_x}")
-        base = torch.tensor(explicit, dtype=torch.long)
-        return base.expand(count, agents, 2).clone()
+        return _explicit_poses(explicit, agents, hi_y, hi_x).expand(count, agents, 2).clone()
     cy, cx = hi_y / 2.0, hi_x / 2.0
     # central box: the middle 20/28 of the image, as poses whose window lies inside it
     box_y = (height * 4 / 28, height * 24 / 28 - window)

@@ -33,10 +33,6 @@ def _base(run: str) -> str:
     return f"{ROOT}/{check_run(run)}"
 
 
-def everything(run: str) -> str:
-    return f"{_base(run)}/**"
-
-
 def episodes(run: str) -> str:
     return f"{_base(run)}/world/episodes"
 

@@ -20,9 +20,7 @@ import json
 import logging
 import os
 import threading
-from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator
 
 import zenoh
 
@@ -101,15 +99,6 @@ def _close_at_exit(session: zenoh.Session) -> None:
         register(close_session, session)
     except RuntimeError:  # interpreter already shutting down
         pass
-
-
-@contextmanager
-def session_scope(cfg: BusConfig) -> Iterator[zenoh.Session]:
-    session = open_session(cfg)
-    try:
-        yield session
-    finally:
-        close_session(session)
 
 
 def free_port() -> int:

@@ -12,7 +12,7 @@ subscriber with msgpack in any language can follow a swarm (docs/WIRE.md has eve
 truncated, a missing or extra field, a wrong type, a wrong schema version, a wrong run, a sender
 that is not the one the key names, a tensor whose dtype or number of dimensions is not the
 schema's or whose bytes do not match its shape. Receivers check what depends on their state
-(rows of the current batch, classes of the model) with `expect_shape`. Every failure is a
+(rows of the current batch, classes of the model) themselves. Every failure is a
 WireError; `listener` turns it into a drop, counted per kind in a `Drops` and logged once per kind,
 so that no payload can crash a process.
 """
@@ -251,14 +251,6 @@ def decode(kind: str, raw: bytes, run: str | None = None, sender: int | None = N
     for name, spec in schema.fields.items():
         out[name] = _check_field(spec, body[name], f"{kind}.{name}")
     return out
-
-
-def expect_shape(msg: Mapping[str, Any], field: str, shape: tuple[int, ...]) -> torch.Tensor:
-    """A receiver's contextual check: `field` must have exactly `shape`."""
-    t = msg[field]
-    if tuple(t.shape) != tuple(shape):
-        raise WireError(f"{msg['kind']}.{field}: shape {tuple(t.shape)}, expected {tuple(shape)}")
-    return t
 
 
 # ------------------------------------------------------------------------------------- receiving

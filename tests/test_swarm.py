@@ -28,15 +28,7 @@ from agents.data import load_dataset
 from agents.graph import GraphError, Graph, load_graph
 from learner.evaluate import evaluate
 
-DATA = os.environ.get("MAIC_DATA_DIR", "/work/shared/data")
 TEST_IMAGES = 1000
-
-
-def _have_mnist() -> bool:
-    return (Path(DATA) / "MNIST" / "raw").is_dir()
-
-
-needs_mnist = pytest.mark.skipif(not _have_mnist(), reason=f"MNIST not under {DATA}")
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -45,8 +37,8 @@ needs_mnist = pytest.mark.skipif(not _have_mnist(), reason=f"MNIST not under {DA
 class Swarm:
     """`maic swarm ...` in the background; its stderr lines kept with their arrival times."""
 
-    def __init__(self, *args: str, cwd: Path):
-        env = {**os.environ, "MAIC_DATA_DIR": DATA, "PYTHONUNBUFFERED": "1"}
+    def __init__(self, *args: str, cwd: Path, data: Path):
+        env = {**os.environ, "MAIC_DATA_DIR": str(data), "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "swarm", *args], cwd=str(cwd), env=env,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[tuple[float, str]] = []
@@ -121,12 +113,12 @@ def alive(pid: int) -> bool:
 
 
 @pytest.fixture
-def swarm(tmp_path):
+def swarm(tmp_path, mnist_dir):
     """Start swarms with swarm(*args); every one is stopped at the end and must leave no process behind."""
     started: list[Swarm] = []
 
     def start(*args: str) -> Swarm:
-        s = Swarm(*args, cwd=tmp_path)
+        s = Swarm(*args, cwd=tmp_path, data=mnist_dir)
         started.append(s)
         return s
 
@@ -149,19 +141,19 @@ def read_predictions(path: Path) -> tuple[list[int], list[int]]:
 
 
 @pytest.fixture(scope="module")
-def test_set():
-    return load_dataset("mnist", False, DATA, download=False)
+def test_set(mnist_dir):
+    return load_dataset("mnist", False, mnist_dir, download=False)
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def checkpoint(tmp_path_factory, mnist_dir):
     """A small checkpoint of the core trainer (3 agents): some perception and a policy that moves."""
     from learner.config import TrainConfig
     from learner.train import train
 
     out = tmp_path_factory.mktemp("ckpt")
     cfg = TrainConfig(agents=3, graph="complete", train_subset=512, test_subset=100, epochs_walk=1, epochs_policy=1,
-                      rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=DATA, download=False, threads=1,
+                      rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=str(mnist_dir), download=False, threads=1,
                       out=str(out), progress=False)
     return train(cfg)
 
@@ -181,7 +173,6 @@ def vectorized(checkpoint: Path, test_set, graph: str, agents: int, count: int):
 # -------------------------------------------------------------------------------- equivalence
 
 
-@needs_mnist
 @pytest.mark.parametrize("graph", ["directed-ring", "complete"])
 def test_swarm_eval_predicts_like_the_vectorized_evaluator(graph, checkpoint, test_set, swarm, tmp_path):
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
@@ -281,7 +272,6 @@ def _per_agent(net, images, p0, mix, wcfg, actions):
 # -------------------------------------------------------------------------------- training
 
 
-@needs_mnist
 def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_set):
     out = tmp_path / "run"
     s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "4096", "--test-subset", "500",
@@ -393,7 +383,6 @@ def _sigkill_mid_episode(s: Swarm, name: str) -> float:
     return time.monotonic()
 
 
-@needs_mnist
 def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint, test_set, swarm, tmp_path):
     pred_csv = tmp_path / "pred.csv"
     count = 2000
@@ -413,7 +402,6 @@ def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint,
     assert predicted == ev.predicted.tolist()  # the failed batch ran again: nothing lost, nothing changed
 
 
-@needs_mnist
 def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
     s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000")
     s.wait_line(r"\[agent 1\] agent 1: weights version")
@@ -423,7 +411,6 @@ def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
     assert not [p for p in s.pids() if alive(p)]
 
 
-@needs_mnist
 def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
     s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000")
     s.wait_line(r"\[agent 1\] agent 1: weights version")
@@ -433,7 +420,6 @@ def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
     assert not [p for p in s.pids() if alive(p)]
 
 
-@needs_mnist
 def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm, tmp_path):
     import msgpack
     import zenoh
@@ -494,7 +480,6 @@ def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm
     assert "Traceback" not in text
 
 
-@needs_mnist
 def test_learner_restart_resumes_from_its_checkpoint_with_rising_versions(swarm, tmp_path):
     out = tmp_path / "run"
     s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "2048", "--test-subset", "64",

@@ -142,12 +142,6 @@ def test_rejects_bad_choices_and_maps():
     rejects("weights", body("weights", tensors={"a": {"dtype": "float32", "shape": [2], "data": b"\0" * 7}}))
 
 
-def test_expect_shape():
-    msg = wire.decode("msg", wire.encode("msg", RUN, 1, **fields("msg")))
-    assert wire.expect_shape(msg, "message", (6, 12)).shape == (6, 12)
-    with pytest.raises(wire.WireError):
-        wire.expect_shape(msg, "message", (64, 12))
-
 
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=300), st.sampled_from(KINDS))
@@ -221,7 +215,7 @@ def test_garbage_over_a_real_zenoh_session_is_dropped():
     """The same listener behind a real subscriber: every malformed put is counted, the thread lives on."""
     import zenoh
 
-    from bus.session import BusConfig, free_port, session_scope
+    from bus.session import BusConfig, close_session, free_port, open_session
 
     drops = wire.Drops()
     got, done = [], threading.Event()
@@ -230,7 +224,8 @@ def test_garbage_over_a_real_zenoh_session_is_dropped():
         got.append(msg)
         done.set()
 
-    with session_scope(BusConfig(hub=f"tcp/127.0.0.1:{free_port()}", serve_hub=True, listen="")) as s:
+    s = open_session(BusConfig(hub=f"tcp/127.0.0.1:{free_port()}", serve_hub=True, listen=""))
+    try:
         sub = s.declare_subscriber(keys.agent_msg(RUN, 1), wire.listener("msg", RUN, drops, handler, keys.sender_of))
         pub = s.declare_publisher(keys.agent_msg(RUN, 1), congestion_control=zenoh.CongestionControl.BLOCK)
         good = wire.encode("msg", RUN, 1, **fields("msg"))
@@ -239,4 +234,6 @@ def test_garbage_over_a_real_zenoh_session_is_dropped():
         pub.put(good)
         assert done.wait(5)
         sub.undeclare()
+    finally:
+        close_session(s)
     assert len(got) == 1 and drops.counts == {"msg": 5}
