@@ -92,6 +92,8 @@ def rollout(
     record_messages: bool = False,
 ) -> Rollout:
     """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N)."""
+    # long because: one time loop in the order agents/episode.py runs it in an agent process;
+    # split into pieces, the order the equivalence tests rely on would no longer be visible at once
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose one of {POLICIES}")
     B, R, N, _ = poses0.shape
