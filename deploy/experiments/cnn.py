@@ -2,7 +2,8 @@
 uncovered (the masked image of the paper's Fig. 5), trained with cross-entropy.
 
 Each epoch draws fresh random walks for the training images, as the distributed model gets
-fresh walks every epoch; the test masks are fixed, the windows of the distributed model's own
+fresh walks every epoch, from the trainer's schedule (learner/schedule.py: the same epoch seeds
+and image order); the test masks are fixed, the windows of the distributed model's own
 random-walk evaluation. Trains into cfg.out with a checkpoint per epoch, so it resumes.
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from deploy.experiments import masks
-from learner import checkpoint, metrics
+from learner import checkpoint, metrics, schedule
 from learner.config import TrainConfig
 
 
@@ -57,19 +58,14 @@ def fit(train_set, test_set, cfg: TrainConfig, epochs: int) -> dict[str, Any]:
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     start_epoch = 0
     if last.exists():
-        state = checkpoint.load(last)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        start_epoch = int(state["epoch"])
-        metrics.truncate(log, start_epoch)
+        start_epoch = checkpoint.restore(checkpoint.load(last), net, opt, log)
     elif log.exists():
         log.unlink()
     test_seen = masks.test_masks(wcfg, cfg.agents, test_set, cfg.seed, cfg.eval_batch, cfg.device)
     test_images = masks.apply(test_set.images, test_seen)
     for epoch in range(start_epoch, epochs):
-        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-        seen = masks.train_masks(wcfg, cfg.agents, train_set, gen)
-        order = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
+        seen = masks.train_masks(wcfg, cfg.agents, train_set, schedule.epoch_generator(cfg, epoch))
+        order = schedule.epoch_order(cfg, epoch, len(train_set))
         begin, loss_sum, correct = time.perf_counter(), 0.0, 0
         for first in range(0, len(order), cfg.batch_size):
             idx = order[first : first + cfg.batch_size]
@@ -88,8 +84,7 @@ def fit(train_set, test_set, cfg: TrainConfig, epochs: int) -> dict[str, Any]:
                "test_accuracy": accuracy(net, test_images, test_set.labels, cfg.device, cfg.eval_batch),
                "seen_fraction": seen.float().mean().item()}
         metrics.append(log, row)
-        checkpoint.save(last, {"config": cfg.to_dict(), "model": net.state_dict(), "optimizer": opt.state_dict(),
-                               "epoch": epoch + 1, "metrics": row})
+        checkpoint.save(last, checkpoint.payload(cfg, net, opt, epoch + 1, row, rng=False))  # it draws from no global RNG
     rows = metrics.read(log)
     return {"accuracy": rows[-1]["test_accuracy"] if rows else None, "epochs": len(rows),
             "train_seconds": sum(r["train_seconds"] for r in rows), "test_seen_fraction": test_seen.float().mean().item()}

@@ -1,20 +1,21 @@
 """What a random walk lets the swarm see, as whole images: the input of the centralized CNN.
 
-walk_poses draws the random walk exactly as learner.rollout.rollout(policy="uniform") does (the
-same generator calls in the same order, batch by batch as learner.evaluate.evaluate), so the
-test masks are the very windows the distributed model saw when it was evaluated with random walks.
+The test masks must be the very windows the distributed model saw when it was evaluated with
+random walks, so test_masks takes evaluate()'s set-up (learner.evaluate: initial poses, action
+generator) and walk_poses moves the agents with the rollout's own trajectory_poses, drawing the
+actions as rollout(policy="uniform") does, batch by batch as evaluate() does (a test checks it).
+Running rollout() itself would need a network and run its perception for nothing.
 seen_masks is deploy.show.seen_mask for a whole batch at once.
 """
 from __future__ import annotations
 
 import torch
 
-from agents.config import WorldConfig
+from agents import world
+from agents.config import ModelConfig, WorldConfig
 from agents.data import ImageSet
-from learner.evaluate import eval_poses
+from learner.evaluate import action_generator, eval_poses
 from learner.rollout import trajectory_poses
-
-ACTIONS = 4  # up, down, left, right (agents.config.ModelConfig.actions)
 
 
 def walk_poses(cfg: WorldConfig, poses0: torch.Tensor, height: int, width: int, generator: torch.Generator,
@@ -28,7 +29,8 @@ def walk_poses(cfg: WorldConfig, poses0: torch.Tensor, height: int, width: int, 
     for start in range(0, count, batch):
         p0 = poses0[start : start + batch].to(device)
         b = len(p0)
-        actions = torch.randint(0, ACTIONS, (cfg.horizon - 1, b, 1, agents), generator=generator, device=device)
+        # rollout()'s uniform draw, (T−1, B, R, N) with R = 1, over the network's action count
+        actions = torch.randint(0, ModelConfig().actions, (cfg.horizon - 1, b, 1, agents), generator=generator, device=device)
         poses = trajectory_poses(p0.reshape(b * agents, 2), actions.reshape(cfg.horizon - 1, b * agents), cfg, height, width)
         out.append(poses.view(cfg.horizon, b, agents, 2).cpu())
     return torch.cat(out, dim=1) if out else torch.zeros(cfg.horizon, 0, agents, 2, dtype=torch.long)
@@ -49,18 +51,17 @@ def seen_masks(poses: torch.Tensor, height: int, width: int, window: int) -> tor
 
 def train_masks(cfg: WorldConfig, agents: int, images: ImageSet, generator: torch.Generator) -> torch.Tensor:
     """(K, H, W) masks of fresh random walks from the layout's initial poses (one epoch's draw)."""
-    from agents import world
-
     _, _, H, W = images.images.shape
     poses0 = world.initial_poses(cfg.layout, len(images), agents, H, W, cfg.window, generator)
     return seen_masks(walk_poses(cfg, poses0, H, W, generator), H, W, cfg.window)
 
 
 def test_masks(cfg: WorldConfig, agents: int, images: ImageSet, seed: int, batch: int, device: str = "cpu") -> torch.Tensor:
-    """(K, H, W) masks of the random walks evaluate(policy="uniform", seed=seed, batch=batch) uses."""
+    """(K, H, W) masks of the random walks evaluate(policy="uniform", seed=seed, batch=batch) uses
+    on `device` (eval_setup's two parts: the images stay where they are)."""
     _, _, H, W = images.images.shape
     poses0 = eval_poses(cfg, len(images), agents, H, W, seed)
-    gen = torch.Generator(device=device).manual_seed(seed + 1)
+    gen = action_generator(seed, device)
     return seen_masks(walk_poses(cfg, poses0, H, W, gen, batch), H, W, cfg.window)
 
 

@@ -12,7 +12,7 @@ import torch
 from deploy.experiments import common, embed, figures
 from deploy.experiments.runner import Cell, Context, Report
 from deploy.experiments.table import Table
-from learner.evaluate import eval_poses
+from learner.evaluate import eval_setup
 from learner.rollout import rollout
 from learner.train import Run
 
@@ -36,10 +36,8 @@ def record(run: Run, count: int) -> tuple[torch.Tensor, torch.Tensor]:
     cfg, net = run.cfg, run.net
     test = run.test_set.subset(count)
     images = test.images.to(cfg.device)
-    _, _, H, W = images.shape
     wcfg = cfg.world_config()
-    poses0 = eval_poses(wcfg, len(images), cfg.agents, H, W, cfg.seed)
-    gen = torch.Generator(device=images.device).manual_seed(cfg.seed + 1)
+    poses0, gen = eval_setup(wcfg, images, cfg.agents, cfg.seed)  # the episodes evaluate() scores
     net.eval()
     out = rollout(net, images, poses0[:, None].to(images.device), run.mix, wcfg, "greedy", generator=gen,
                   communicate=cfg.communicate, record_messages=True)
