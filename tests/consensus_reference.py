@@ -60,7 +60,7 @@ def ratio_consensus(
     must be strongly connected (GraphError otherwise). window: D, the check period, must be >= the
     diameter (ValueError otherwise); default n.
     """
-    # One function, not three: the set-up, the round loop and the result share a dozen tensors.
+    # long because: the set-up, the round loop and the result share a dozen tensors; split, they would pass them all around
     n = graph.n
     check_value(values)
     if values.dim() < 1 or values.shape[0] != n:
