@@ -34,6 +34,13 @@ class Rollout(NamedTuple):
     messages: torch.Tensor | None  # (T, B, R, N, n_m) messages sent after each step, when recorded
 
 
+def uniform_actions(horizon: int, images: int, rollouts: int, agents: int, actions: int,
+                    generator: torch.Generator | None, device: torch.device | str) -> torch.Tensor:
+    """A random walk's moves (T−1, B, R, N), drawn as rollout(policy="uniform") draws them: a
+    figure or a baseline that redraws them with the same generator sees the same walks."""
+    return torch.randint(0, actions, (horizon - 1, images, rollouts, agents), generator=generator, device=device)
+
+
 def trajectory_poses(poses0: torch.Tensor, actions: torch.Tensor, cfg: WorldConfig, height: int, width: int) -> torch.Tensor:
     """All T poses (T, rows, 2) from initial poses (rows, 2) and actions (T−1, rows)."""
     poses = [poses0]
@@ -109,7 +116,7 @@ def rollout(
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
     if policy == "uniform":
-        actions = torch.randint(0, net.cfg.actions, (T - 1, B, R, N), generator=generator, device=device)
+        actions = uniform_actions(T, B, R, N, net.cfg.actions, generator, device)
     if known:
         if actions is None or actions.shape != (T - 1, B, R, N):
             raise ValueError(f"replay needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")

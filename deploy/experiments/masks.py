@@ -15,7 +15,7 @@ from agents import world
 from agents.config import ModelConfig, WorldConfig
 from agents.data import ImageSet
 from learner.evaluate import action_generator, eval_poses
-from learner.rollout import trajectory_poses
+from learner.rollout import trajectory_poses, uniform_actions
 
 
 def walk_poses(cfg: WorldConfig, poses0: torch.Tensor, height: int, width: int, generator: torch.Generator,
@@ -30,7 +30,7 @@ def walk_poses(cfg: WorldConfig, poses0: torch.Tensor, height: int, width: int, 
         p0 = poses0[start : start + batch].to(device)
         b = len(p0)
         # rollout()'s uniform draw, (T−1, B, R, N) with R = 1, over the network's action count
-        actions = torch.randint(0, ModelConfig().actions, (cfg.horizon - 1, b, 1, agents), generator=generator, device=device)
+        actions = uniform_actions(cfg.horizon, b, 1, agents, ModelConfig().actions, generator, device)
         poses = trajectory_poses(p0.reshape(b * agents, 2), actions.reshape(cfg.horizon - 1, b * agents), cfg, height, width)
         out.append(poses.view(cfg.horizon, b, agents, 2).cpu())
     return torch.cat(out, dim=1) if out else torch.zeros(cfg.horizon, 0, agents, 2, dtype=torch.long)
