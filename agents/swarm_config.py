@@ -1,35 +1,85 @@
 """The swarm's own options (the bus, consensus, timeouts, fault handling); the model and the
 training options stay in learner/config.py's TrainConfig. `maic swarm|agent|world|learner` build
 their flags from these fields, defaults included.
+
+Each field's metadata gives its `help`, its `group` (the `--help` section it is listed in) and
+what values it allows (`min`, `above`, `choices`); `validate()` checks them all at once, up front,
+so that a bad value is a one-line ConfigError naming the flag, before anything is loaded or started.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from pathlib import Path
 
 from agents.config import DictConfig
 from bus.session import DEFAULT_HUB, BusConfig
 
+POLICIES = ("greedy", "sample", "uniform")  # learner/evaluate.py's EVAL_POLICIES
+GROUPS = {  # --help section titles, in order
+    "model": "model (the task and the network; saved in the checkpoint)",
+    "training": "training",
+    "data": "data",
+    "swarm": "swarm (bus, consensus, evaluation)",
+    "faults": "faults/timeouts",
+}
+
+
+class ConfigError(ValueError):
+    """An option outside what it allows: "--flag VALUE: what is allowed"."""
+
+
+def flag_of(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def check_fields(cfg) -> None:
+    """The metadata checks of every field of the dataclass `cfg`: min, above (strictly), choices."""
+    for f in fields(cfg):
+        value, meta = getattr(cfg, f.name), f.metadata
+        if isinstance(value, bool):
+            continue
+        if "min" in meta and value < meta["min"]:
+            raise ConfigError(f"{flag_of(f.name)} {value}: must be at least {meta['min']}{meta.get('why', '')}")
+        if "above" in meta and not value > meta["above"]:
+            raise ConfigError(f"{flag_of(f.name)} {value}: must be above {meta['above']}{meta.get('why', '')}")
+        if "choices" in meta and value not in meta["choices"]:
+            raise ConfigError(f"{flag_of(f.name)} {value}: choose one of {', '.join(meta['choices'])}")
+
+
+def _f(default, help_: str, group: str, **allowed):
+    return field(default=default, metadata={"help": help_, "group": group, **allowed})
+
 
 @dataclass
 class SwarmConfig(DictConfig):
-    run: str = field(default="maic", metadata={"help": "run name: the <run> in every key expression"})
-    hub: str = field(default=DEFAULT_HUB, metadata={"help": "Zenoh endpoint of the hub every process connects to"})
-    zenoh_config: str = field(default="", metadata={"help": "Zenoh JSON5 config file used as it is (default $ZENOH_CONFIG, else loopback)"})
-    episodes: int = field(default=64, metadata={"help": "test images per episode batch in evaluation (one message per step carries them all)"})
-    policy: str = field(default="greedy", metadata={"help": "evaluation policy: greedy, sample or uniform"})
-    tol: float = field(default=1e-6, metadata={"help": "consensus tolerance on the max-min spread of the agents' ratios"})
-    max_rounds: int = field(default=10_000, metadata={"help": "consensus round cap"})
-    step_timeout: float = field(default=10.0, metadata={"help": "seconds an agent waits for an in-neighbour's message or consensus round"})
-    batch_timeout: float = field(default=60.0, metadata={"help": "seconds the world waits for every agent's result of a batch"})
-    join_timeout: float = field(default=60.0, metadata={"help": "seconds the world waits for every process to be alive"})
-    update_timeout: float = field(default=120.0, metadata={"help": "seconds the world waits for the learner to apply a batch"})
-    weights_timeout: float = field(default=30.0, metadata={"help": "seconds an agent waits for the weights version a batch names"})
-    staleness: int = field(default=0, metadata={"help": "training batches the world may run ahead of the learner (0 = on-policy)"})
-    retries: int = field(default=5, metadata={"help": "times the world re-runs a failed episode batch before giving up"})
-    checkpoint_every: int = field(default=10, metadata={"help": "learner updates between checkpoints"})
-    robust: bool = field(default=False, metadata={"help": "loss-robust ratio consensus (running sums); off: every round waits for every payload"})
-    restarts: int = field(default=0, metadata={"help": "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)"})
+    run: str = _f("maic", "run name: the <run> in every key expression", "swarm")
+    hub: str = _f(DEFAULT_HUB, "Zenoh endpoint of the hub every process connects to", "swarm")
+    zenoh_config: str = _f("", "Zenoh JSON5 config file used as it is (default $ZENOH_CONFIG, else loopback)", "swarm")
+    episodes: int = _f(64, "test images per episode batch in evaluation (one message per step carries them all)", "swarm", min=1)
+    policy: str = _f("greedy", "evaluation policy", "swarm", choices=POLICIES)
+    tol: float = _f(1e-6, "consensus tolerance on the max-min spread of the agents' ratios", "swarm", above=0)
+    max_rounds: int = _f(10_000, "consensus round cap", "swarm", min=1)
+    step_timeout: float = _f(10.0, "seconds an agent waits for an in-neighbour's message or consensus round", "faults", above=0)
+    batch_timeout: float = _f(60.0, "seconds the world waits for every agent's result of a batch", "faults", above=0)
+    join_timeout: float = _f(60.0, "seconds the world waits for every process to be alive", "faults", above=0)
+    update_timeout: float = _f(120.0, "seconds the world waits for the learner to apply a batch", "faults", above=0)
+    weights_timeout: float = _f(30.0, "seconds an agent waits for the weights version a batch names", "faults", above=0)
+    staleness: int = _f(0, "training batches the world may run ahead of the learner (0 = on-policy)", "swarm", min=0)
+    retries: int = _f(5, "times the world re-runs a failed episode batch before giving up", "faults", min=0)
+    checkpoint_every: int = _f(10, "learner updates between checkpoints", "swarm", min=1)
+    robust: bool = _f(False, "loss-robust ratio consensus (running sums); off: every round waits for every payload", "faults")
+    restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
 
     def bus(self, serve_hub: bool = False) -> BusConfig:
         return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config)
 
+    def validate(self) -> "SwarmConfig":
+        """Every option within what it allows, else a one-line ConfigError naming the flag."""
+        check_fields(self)
+        if not self.run or any(c in self.run for c in "/*$?# "):
+            raise ConfigError(f"--run {self.run!r}: a non-empty name without '/', '*', '$', '?', '#' or spaces")
+        if not self.hub:
+            raise ConfigError("--hub '': give a Zenoh endpoint such as tcp/127.0.0.1:7447")
+        if self.zenoh_config and not Path(self.zenoh_config).expanduser().is_file():
+            raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file; give a Zenoh JSON5 config file")
+        return self

@@ -54,7 +54,7 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         try:
             return zenoh.Config.from_file(path)
         except Exception as exc:  # zenoh raises ZError for unreadable or invalid files
-            raise BusError(f"zenoh config {path}: {exc}") from None
+            raise BusError(f"zenoh config {path}: {exc}; fix the file or name another with --zenoh-config / $ZENOH_CONFIG") from None
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -76,7 +76,13 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         raise
     except Exception as exc:
         where = config_file(cfg) or (f"listening on {cfg.hub}" if cfg.serve_hub else f"hub {cfg.hub}")
-        raise BusError(f"cannot open a Zenoh session ({where}): {exc}") from None
+        if config_file(cfg):
+            fix = "check the endpoints in that file"
+        elif cfg.serve_hub:
+            fix = "is another maic world or swarm serving it? stop it, or choose a free --hub tcp/127.0.0.1:PORT"
+        else:
+            fix = "check --hub (the endpoint the world or the swarm listens on)"
+        raise BusError(f"cannot open a Zenoh session ({where}): {' '.join(str(exc).split())}; {fix}") from None
     _close_at_exit(session)
     return session
 

@@ -1,40 +1,89 @@
 """The `maic` command: train, eval and show (the swarm's commands come with deploy/swarm.py).
 
-Every `maic train` flag is a TrainConfig field (learner/config.py), default included.
-Errors a user can fix (a bad graph file, a missing dataset, a bad checkpoint) print one line
-and exit 2, without a traceback.
+Every `maic train` flag is a TrainConfig field (learner/config.py), default included, listed
+under its field's `group` in --help. Errors a user can fix (an option out of range, a bad graph
+file, a missing dataset, a bad checkpoint, a taken port, processes that never join) print one line
+`maic: error: ...` and exit 2, without a traceback; options are checked (TrainConfig.validate,
+SwarmConfig.validate) before any data is loaded.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import re
 import sys
 from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Sequence
 
-from agents.data import DataError
+from agents.data import DataError, data_dir
 from agents.graph import GraphError
+from agents.swarm_config import GROUPS, POLICIES, ConfigError
+from bus.session import BusError
 from deploy import experiment_cli, swarm_cli
 from learner.checkpoint import CheckpointError
 from learner.config import TrainConfig
+from learner.tensorboard import TensorBoardMissing
+from learner.world_node import WorldError
 
-USER_ERRORS = (DataError, GraphError, CheckpointError, ValueError, FileNotFoundError)
+__version__ = "0.1.0"  # the fallback of --version without installed metadata; pyproject.toml's version
+USER_ERRORS = (DataError, GraphError, CheckpointError, ValueError, FileNotFoundError, FileExistsError, BusError, WorldError,
+               TensorBoardMissing)
+HINTS = {  # the fix, where the exception's own message names only the cause
+    WorldError: "check that every process runs with the same --run and --hub, or raise --join-timeout",
+}
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError, version as installed
+
+    try:
+        return installed("maic")
+    except PackageNotFoundError:
+        return __version__
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line `maic: error: --flag VALUE: what is allowed`, exit 2."""
+
+    def error(self, message: str):
+        m = re.match(r"argument (\S+): invalid choice: '?(.*?)'? \(choose from (.*)\)$", message)
+        if m:
+            message = f"{m[1]} {m[2]}: choose one of {m[3].replace(chr(39), '')}"
+        elif m := re.match(r"argument (\S+): invalid (int|float) value: '?(.*?)'?$", message):
+            message = f"{m[1]} {m[3]}: must be {'an integer' if m[2] == 'int' else 'a number'}"
+        else:
+            message = re.sub(r"^argument (\S+): ", r"\1: ", message)
+        self.exit(2, f"maic: error: {message} (see {self.prog} --help)\n")
+
+
+def shown_default(name: str, default) -> str:
+    if name == "data_dir":
+        return f"$MAIC_DATA_DIR, else ~/.cache/maic/data; here: {data_dir()}"
+    return str(default)
 
 
 def add_config_flags(parser: argparse.ArgumentParser, cls=TrainConfig, only: Sequence[str] | None = None) -> None:
-    """One flag per dataclass field: --batch-size for batch_size, --no-X for booleans."""
+    """One flag per dataclass field: --batch-size for batch_size, --no-X for booleans; each in the
+    argument group its field's metadata names (one group per title and parser)."""
+    groups = parser.__dict__.setdefault("_maic_groups", {})
     for f in fields(cls):
         if only is not None and f.name not in only:
             continue
+        group = f.metadata.get("group", "")
+        if group and group not in groups:
+            groups[group] = parser.add_argument_group(GROUPS.get(group, group))
+        target = groups.get(group, parser)
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not MISSING else None
-        help_ = f"{f.metadata.get('help', '')} (default: {default})"
+        help_ = f"{f.metadata.get('help', '')} (default: {shown_default(f.name, default)})"
+        if default == "" and "default" in f.metadata.get("help", ""):
+            help_ = f.metadata["help"]
         if f.type in (bool, "bool"):
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
+            target.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
         else:
             kind = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__, str)
-            parser.add_argument(flag, dest=f.name, type=kind, default=default, help=help_)
+            target.add_argument(flag, dest=f.name, type=kind, default=default, help=help_, choices=f.metadata.get("choices"))
 
 
 def config_from_args(args: argparse.Namespace, cls=TrainConfig):
@@ -44,7 +93,7 @@ def config_from_args(args: argparse.Namespace, cls=TrainConfig):
 def cmd_train(args: argparse.Namespace) -> int:
     from learner.train import describe, train
 
-    cfg = config_from_args(args)
+    cfg = config_from_args(args).validate()
     print(f"maic train: {describe(cfg)} -> {cfg.out}", file=sys.stderr)
 
     def report(row):
@@ -57,12 +106,25 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_eval_flags(args: argparse.Namespace) -> None:
+    """The flags of eval_flags (and show's, eval's own), before anything is loaded."""
+    for name, low in (("test_subset", 0), ("agents", 0), ("horizon", 0), ("seed", 0), ("count", 1), ("first", 0)):
+        value = getattr(args, name, None)
+        if value is not None and value < low:
+            raise ConfigError(f"--{name.replace('_', '-')} {value}: must be at least {low}")
+    for policy in getattr(args, "policies", "greedy").split(","):
+        if policy not in POLICIES:
+            raise ConfigError(f"--policies {args.policies}: a comma-separated list of {', '.join(POLICIES)}")
+
+
 def _load_for_eval(args):
     from agents.data import load_dataset
     from agents.graph import load_graph
     from learner.checkpoint import load_model
+    from learner.models import resolve_model
 
-    net, ckpt = load_model(args.checkpoint)
+    check_eval_flags(args)
+    net, ckpt = load_model(resolve_model(args.checkpoint))
     cfg = TrainConfig.from_dict(ckpt["config"])
     # shared weights: the same checkpoint runs with another team size or horizon (docs/RESULTS.md,
     # generalization); a model trained with --agents-min / --horizon-min is meant for exactly this
@@ -107,13 +169,25 @@ def cmd_show(args: argparse.Namespace) -> int:
     net, cfg, test, mix = _load_for_eval(args)
     first = args.first
     path = show(net, test.images[first : first + args.count], test.labels[first : first + args.count], mix, cfg.world_config(),
-                cfg.agents, args.out or Path(args.checkpoint).with_name("show.png"), args.policy, args.seed, cfg.communicate)
+                cfg.agents, args.out or default_show_path(args.checkpoint), args.policy, args.seed, cfg.communicate)
     print(path)
     return 0
 
 
+def default_show_path(checkpoint: str) -> Path:
+    """show.png beside a checkpoint file; show-NAME.png in the current folder for a shipped model's name
+    (its folder may be read-only, under the install prefix)."""
+    from learner.models import is_name, resolve_model
+
+    path = resolve_model(checkpoint)
+    if is_name(checkpoint) and not Path(checkpoint).is_file():
+        return Path(f"show-{checkpoint}.png")
+    return path.with_name("show.png")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="maic", description="multi-agent image classification (Mousavi et al., IROS 2019)")
+    parser = Parser(prog="maic", description="multi-agent image classification (Mousavi et al., IROS 2019)")
+    parser.add_argument("--version", action="version", version=f"maic {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="two-stage training: random walks, then the policy")
@@ -122,8 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     def eval_flags(q):
-        q.add_argument("checkpoint", help="a checkpoint written by maic train")
-        q.add_argument("--data-dir", default="", help="dataset folder (default: the checkpoint's, $MAIC_DATA_DIR, ~/.cache/maic/data)")
+        q.add_argument("checkpoint", help="a checkpoint written by maic train, or a shipped model's name (models/)")
+        q.add_argument("--data-dir", default="", help=f"dataset folder (default: the checkpoint's, else $MAIC_DATA_DIR, else "
+                                                      f"~/.cache/maic/data; here: {data_dir()})")
         q.add_argument("--test-subset", type=int, default=0, help="first K test images only (0 = all)")
         q.add_argument("--download", action=argparse.BooleanOptionalAction, default=True,
                        help="download the dataset when it is missing (default: true)")
@@ -140,10 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("show", help="PNG of agents' windows and paths over test images")
     eval_flags(p)
-    p.add_argument("--out", default="", help="PNG path (default: show.png beside the checkpoint)")
+    p.add_argument("--out", default="", help="PNG path (default: show.png beside the checkpoint; show-NAME.png here for a shipped model)")
     p.add_argument("--count", type=int, default=8, help="number of test images")
     p.add_argument("--first", type=int, default=0, help="index of the first test image")
-    p.add_argument("--policy", default="greedy", help="greedy, sample or uniform")
+    p.add_argument("--policy", default="greedy", choices=POLICIES, help="the policy the agents move by")
     p.set_defaults(func=cmd_show)
 
     swarm_cli.add_commands(sub, eval_flags)
@@ -156,7 +231,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return args.func(args)
     except USER_ERRORS as exc:
-        print(f"maic: error: {exc}", file=sys.stderr)
+        hint = next((h for cls, h in HINTS.items() if isinstance(exc, cls)), "")
+        line = " ".join(str(exc).split())  # one line, whatever the message held
+        print(f"maic: error: {line}" + (f"; {hint}" if hint else ""), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("maic: interrupted", file=sys.stderr)

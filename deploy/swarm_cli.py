@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from agents.swarm_config import SwarmConfig
+from agents.swarm_config import ConfigError, SwarmConfig
 from learner.config import TrainConfig
 
 log = logging.getLogger("maic")
@@ -75,18 +75,24 @@ def add_commands(sub, eval_flags=None) -> None:
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
     """--train: the flags; --eval: the checkpoint's config with --agents, --graph, --data-dir,
-    --test-subset, --seed and --threads from the flags."""
-    from deploy.cli import config_from_args
+    --test-subset, --seed and --threads from the flags. Either is checked before anything loads;
+    --eval takes a shipped model's name too (resolved here, so the plan holds the file)."""
+    from deploy.cli import check_eval_flags, config_from_args
     from learner import checkpoint
+    from learner.models import resolve_model
 
     if getattr(args, "eval", ""):
+        check_eval_flags(args)
+        if args.agents is not None and args.agents < 1:
+            raise ConfigError(f"--agents {args.agents}: must be at least 1")
+        args.eval = str(resolve_model(args.eval))
         cfg = TrainConfig.from_dict(checkpoint.load(args.eval)["config"])
         cfg.data_dir = args.data_dir or cfg.data_dir
         cfg.test_subset, cfg.seed, cfg.threads = args.test_subset, args.seed, args.threads
     else:
         defaults = TrainConfig()
         values = {k: v for k, v in vars(args).items() if v is not None}
-        cfg = config_from_args(argparse.Namespace(**{**defaults.to_dict(), **values}))
+        cfg = config_from_args(argparse.Namespace(**{**defaults.to_dict(), **values})).validate()
         if cfg.horizon_min or cfg.agents_min:
             raise ValueError("--horizon-min/--agents-min: a swarm trains with its N agent processes and one T; "
                              "train on a range with `maic train`, then run the checkpoint here with --eval")
@@ -100,7 +106,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 def swarm_config(args: argparse.Namespace) -> SwarmConfig:
     from deploy.cli import config_from_args
 
-    return config_from_args(args, SwarmConfig)
+    return config_from_args(args, SwarmConfig).validate()
 
 
 def plan_of(args: argparse.Namespace, needs_mode: bool = True):

@@ -32,6 +32,7 @@ from bus.node import BusNode, Pub, Stop, Sub
 from learner import checkpoint, metrics, replay
 from learner.config import TrainConfig
 from learner.schedule import stage_of
+from learner.tensorboard import open_writer
 from learner.train import make_optimizer
 
 log = logging.getLogger("maic.learner")
@@ -68,6 +69,7 @@ class LearnerNode(BusNode):
         self._worst_q_gap = 0.0  # the largest |recorded − replayed q_i| among them
         self._weights_bytes = b""
         self._status_bytes = b""
+        self.tb = open_writer(train and cfg.tensorboard, self.out)  # --tensorboard: each update's row, as scalars
 
     # ----------------------------------------------------------------------------- building
 
@@ -189,6 +191,7 @@ class LearnerNode(BusNode):
                 log.info("learner: checkpoint %s", path)
             return 0
         finally:
+            self.tb.close()
             self.close()
 
     def _next_batch(self) -> int | None:
@@ -260,6 +263,7 @@ class LearnerNode(BusNode):
         self._last = {"loss": float(rep.loss.detach()), "reward": float(rep.reward.detach().mean()),
                       "logprob_gap": g["logprob_gap"], "q_gap": g["q_gap"], "staleness": staleness}
         metrics.append(self.out / UPDATES, {"batch": b, "version": self.version, **self._last})
+        self.tb.scalars("learner", {"batch": b, **self._last}, self.version)
         note = ""
         if g["pose_mismatches"]:
             note = f"batch {b}: {g['pose_mismatches']} replayed poses differ from the recorded ones"

@@ -24,6 +24,7 @@ from learner.evaluate import EVAL_POLICIES, evaluate
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import rollout
 from learner.schedule import epoch_batches, epoch_generator, stage_of
+from learner.tensorboard import Writer, open_writer
 
 
 @dataclass
@@ -78,7 +79,8 @@ def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.O
     return torch.optim.Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy, fused=True)
 
 
-def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True) -> dict[str, float]:
+def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True, tb: Writer | None = None) -> dict[str, float]:
+    """One epoch of updates; `tb` (--tensorboard) also gets each update's loss, reward, accuracy and images/s."""
     cfg, net = run.cfg, run.net
     stage = stage_of(cfg, epoch)
     gen = epoch_generator(cfg, epoch, cfg.device)  # actions, on the model's device
@@ -88,6 +90,8 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
     net.train()
     totals = {"loss": 0.0, "reward": 0.0, "correct": 0.0, "seen": 0}
     start = time.perf_counter()
+    if tb is not None:
+        tb.restart_clock()
     bar = tqdm(total=len(labels), desc=f"epoch {epoch + 1}/{cfg.epochs} stage {stage}", unit="img", disable=not progress, leave=False)
     for batch in epoch_batches(cfg, epoch, len(labels), H, W):
         idx, B = batch.image_ids, len(batch.image_ids)
@@ -105,6 +109,9 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
         totals["reward"] += r.detach().mean().item() * B
         totals["correct"] += (out.q_bar.detach().argmax(-1) == labs[:, None]).float().mean().item() * B
         totals["seen"] += B
+        if tb is not None and tb.on:  # off (the default): nothing above changes
+            tb.update(B, loss=loss.item(), reward=r.detach().mean().item(),
+                      accuracy=(out.q_bar.detach().argmax(-1) == labs[:, None]).float().mean().item())
         bar.update(B)
         bar.set_postfix(img_s=f"{totals['seen'] / (time.perf_counter() - start):.0f}", loss=f"{totals['loss'] / totals['seen']:.3f}")
     bar.close()
@@ -151,6 +158,7 @@ def train(
         # the run's identity comes from the checkpoint; only the epoch counts may grow
         saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
         saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
+        saved.tensorboard = cfg.tensorboard
         cfg = saved
         start_epoch = int(state["epoch"])
     elif log.exists():
@@ -163,13 +171,17 @@ def train(
     if state is not None:  # the optimizer state only fits the stage it was saved in
         checkpoint.restore(state, run.net, opt if state["stage"] == stage_of(cfg, start_epoch) else None, log)
     path = last
+    tb = open_writer(cfg.tensorboard, out)
+    tb.step = start_epoch * -(-len(run.train_set) // cfg.batch_size)  # updates before this epoch (resume)
     for epoch in range(start_epoch, cfg.epochs):
         stage = stage_of(cfg, epoch)
         if epoch > start_epoch and stage != stage_of(cfg, epoch - 1):
             opt = make_optimizer(run.net, stage, cfg)
         row: dict[str, Any] = {"epoch": epoch + 1, "stage": stage}
-        row.update(train_epoch(run, opt, epoch, cfg.progress))
+        row.update(train_epoch(run, opt, epoch, cfg.progress, tb))
         row.update(evaluate_all(run))
+        tb.scalars("epoch", {k: v for k, v in row.items() if k not in ("epoch", "stage")}, epoch + 1)
+        tb.flush()
         metrics.append(log, row)
         payload = checkpoint.payload(cfg, run.net, opt, epoch + 1, row, stage=stage, version=epoch + 1)
         checkpoint.save(out / f"epoch{epoch + 1:03d}.pt", payload)
@@ -178,6 +190,7 @@ def train(
             metrics.plot_accuracy(metrics.read(log), out / "accuracy.png", title=describe(cfg))
         if on_epoch:
             on_epoch(row)
+    tb.close()
     return path
 
 
