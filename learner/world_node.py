@@ -28,7 +28,7 @@ import torch
 from agents.config import WorldConfig
 from agents.data import ImageSet
 from agents.swarm_config import SwarmConfig
-from bus import keys, wire
+from bus import keys
 from bus.node import BusNode, Pub, Sub
 from learner.config import TrainConfig
 from learner.schedule import epoch_batches
