@@ -416,7 +416,7 @@ class TaskCore:
         if self.message_size:
             if message is None:
                 message = torch.zeros(B, N, self.message_size)
-            self.sent = self.sent.clone()  # observations already handed out keep their values
+            # in place: observe() hands out copies (advanced indexing), never views of self.sent
             self.sent[:, :N] = message.to(torch.float32).clamp(-MESSAGE_BOUND, MESSAGE_BOUND)
         self.t += 1
         prediction = None
@@ -617,7 +617,8 @@ class VectorImageClassificationTask:
         self.generator = torch.Generator().manual_seed(0)
 
     def reset(self, seed: int | None = None, index: torch.Tensor | None = None):
-        """New episodes on `index` (num_envs,) images, or num_envs images drawn uniformly."""
+        """New episodes on the images `index` (any count: an evaluation passes its chunk of the test
+        set), or on num_envs images drawn uniformly with the env's generator."""
         if seed is not None:
             self.generator.manual_seed(seed)
         if index is None:

@@ -435,6 +435,7 @@ def test_vector_env_matches_parallel_env():
         vrecord.append(vobs)
         assert done == (t == 4)
     assert torch.equal(info["label"], labels)
+    assert not vrecord[0]["messages"].any()  # observations handed out are copies: later steps leave them alone
     for b in range(6):
         par = ImageClassificationTask(images, labels, **kw)
         obs, _ = par.reset(options={"index": b})
