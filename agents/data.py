@@ -116,6 +116,18 @@ def load_dataset(
     return ImageSet(images, data.labels, data.classes, data.name, data.class_names)
 
 
+def load_configured(cfg, train: bool, download: bool | None = None) -> ImageSet:
+    """load_dataset with the data fields of a TrainConfig (dataset, data_dir, download, resize,
+    grayscale): one call for every call site, so that --resize and --grayscale reach each loader
+    (and a checkpoint's config reloads its test set as it was trained). Duck-typed, so agents/
+    does not import learner/; `download` overrides cfg.download (e.g. an eval's --no-download)."""
+    return load_dataset(
+        cfg.dataset, train, getattr(cfg, "data_dir", "") or None,
+        getattr(cfg, "download", True) if download is None else download,
+        resize=getattr(cfg, "resize", 0), grayscale=getattr(cfg, "grayscale", False),
+    )
+
+
 # ---- torchvision ------------------------------------------------------------------------------
 
 def _load_torchvision(name: str, train: bool, root, download: bool) -> ImageSet:

@@ -6,7 +6,7 @@ import pytest
 import torch
 from PIL import Image
 
-from agents.data import DataError, ImageSet, load_dataset, split_indices
+from agents.data import DataError, ImageSet, load_configured, load_dataset, split_indices
 
 
 def _png(path, array, mode=None):
@@ -213,12 +213,18 @@ def test_torchvision_positional_call_and_transforms(mnist_dir):
     assert torch.equal(load_dataset("mnist", False, mnist_dir, False, grayscale=True).images[:4], plain.images[:4])
 
 
-def test_train_config_has_resize_and_grayscale():
+def test_train_config_resize_and_grayscale_reach_the_loader(tmp_path):
     from learner.config import TrainConfig
 
     cfg = TrainConfig()
     assert cfg.resize == 0 and cfg.grayscale is False
     assert TrainConfig.from_dict({**cfg.to_dict(), "resize": 20, "grayscale": True}).resize == 20
+    rng = np.random.default_rng(0)
+    spec = _npz(tmp_path / "rgb.npz", images=rng.integers(0, 256, (10, 9, 9, 3), dtype=np.uint8), labels=np.arange(10) % 2)
+    cfg = TrainConfig(dataset=spec, resize=6, grayscale=True)
+    train, test = load_configured(cfg, True), load_configured(cfg, False)
+    assert train.images.shape == (8, 1, 6, 6) and test.images.shape == (2, 1, 6, 6)
+    assert load_configured(TrainConfig(dataset=spec), True).images.shape == (8, 3, 9, 9)
 
 
 def test_own_images_drive_the_task_env(tmp_path):
