@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from agents.config import DictConfig
+from bus import keys
 from bus.session import DEFAULT_HUB, BusConfig
 
 POLICIES = ("greedy", "sample", "uniform")  # learner/evaluate.py's EVAL_POLICIES
@@ -76,8 +77,10 @@ class SwarmConfig(DictConfig):
     def validate(self) -> "SwarmConfig":
         """Every option within what it allows, else a one-line ConfigError naming the flag."""
         check_fields(self)
-        if not self.run or any(c in self.run for c in "/*$?# "):
-            raise ConfigError(f"--run {self.run!r}: a non-empty name without '/', '*', '$', '?', '#' or spaces")
+        try:
+            keys.check_run(self.run)
+        except ValueError:
+            raise ConfigError(f"--run {self.run!r}: a name of letters, digits, '_', '-' or '.'") from None
         if not self.hub:
             raise ConfigError("--hub '': give a Zenoh endpoint such as tcp/127.0.0.1:7447")
         if self.zenoh_config and not Path(self.zenoh_config).expanduser().is_file():

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import threading
 from dataclasses import dataclass
 
@@ -82,7 +83,8 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
             fix = "is another maic world or swarm serving it? stop it, or choose a free --hub tcp/127.0.0.1:PORT"
         else:
             fix = "check --hub (the endpoint the world or the swarm listens on)"
-        raise BusError(f"cannot open a Zenoh session ({where}): {' '.join(str(exc).split())}; {fix}") from None
+        cause = re.sub(r"\s+at \S+\.rs:\d+\.?", "", " ".join(str(exc).split()))  # Zenoh's Rust source locations
+        raise BusError(f"cannot open a Zenoh session ({where}): {cause}; {fix}") from None
     _close_at_exit(session)
     return session
 

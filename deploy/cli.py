@@ -227,7 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or an argparse error already printed in one line
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         return args.func(args)
     except USER_ERRORS as exc:
