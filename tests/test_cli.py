@@ -166,3 +166,28 @@ def test_eval_runs_a_checkpoint_with_another_team_size_and_horizon(trained, mnis
     assert (n0, t0) == (2, 4) and torch.equal(mix0, load_graph("complete", 2).mix_matrix())  # the checkpoint's own
     assert (n1, t1) == (3, 6) and torch.equal(mix1, load_graph("complete", 3).mix_matrix())
     assert capsys.readouterr().out.count("on 20 images") == 2
+
+
+def test_a_shipped_models_name_works_for_eval_show_and_swarm_eval(trained, mnist_dir, tmp_path, monkeypatch, capsys):
+    """`maic eval NAME`, `maic show NAME`, `maic swarm --eval NAME` find models/NAME.pt (learner/models.py)."""
+    import shutil
+
+    import learner.models
+    from deploy import swarm_cli
+    from deploy.cli import build_parser
+
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(trained[0] / "last.pt", models / "tiny-test.pt")
+    monkeypatch.setattr(learner.models, "REPO_MODELS", models)
+    monkeypatch.chdir(tmp_path)
+    assert main(["eval", "tiny-test", "--test-subset", "10", "--data-dir", str(mnist_dir), "--policies", "greedy"]) == 0
+    assert "greedy   test accuracy" in capsys.readouterr().out
+    assert main(["show", "tiny-test", "--count", "2", "--data-dir", str(mnist_dir)]) == 0
+    assert capsys.readouterr().out.strip() == "show-tiny-test.png"  # here, not in the (maybe read-only) models folder
+    assert (tmp_path / "show-tiny-test.png").read_bytes()[:8] == PNG
+    args = build_parser().parse_args(["swarm", "--eval", "tiny-test", "--data-dir", str(mnist_dir)])
+    cfg = swarm_cli.train_config(args)
+    assert args.eval == str(models / "tiny-test.pt") and cfg.hidden == 16  # the plan carries the file
+    rc = main(["eval", "no-such-model"])
+    _assert_user_error(rc, capsys.readouterr().err, "no-such-model", "tiny-test")
