@@ -2,7 +2,12 @@
 
 Measured result (MNIST, N=2, f=4, T=7, complete graph, `inner` starts, reward "correct"; one
 thread on a 2-core machine shared with other jobs; see docs/ENV.md for the full comparison):
-    RESULT_PLACEHOLDER
+    --minutes 5:   45.2% test accuracy (10,000 MNIST test images; 245 iterations, 125,440 episodes)
+    --minutes 10:  62.7% (637 iterations, 326,144 episodes); chance is 10%
+    maic's own trainer (the paper's generalized policy gradient) on the same task: 86.3% after
+    5.0 min of training, 95.4% after 10.6 min (models/mnist-f4t7.pt); at an equal 49,152 episodes
+    on 4,096 images IPPO 20.5% against maic train's 27.1%. Without the message channel
+    (--message-size 0) 245 iterations give 50.5%: IPPO does not learn to use messages this soon.
 
 This is the standard recipe a MARL library would apply to a new task, written out CleanRL-style in
 one file so that nothing is hidden: independent PPO (each agent optimises its own clipped surrogate
