@@ -490,3 +490,22 @@ def test_ippo_example_trains_a_few_iterations(mnist_dir, monkeypatch, tmp_path):
     assert 0.0 <= result["test_accuracy"] <= 1.0
     saved = json.loads(out.read_text())
     assert saved["result"] == result and saved["log"][0]["iteration"] == 1
+
+
+def test_task_renders_and_pickles():
+    """render() is the world's (windows outlined); the env pickles, as process-based vectorizers need."""
+    import pickle
+
+    env = _task(n_agents=2, layout="0,0;24,24", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step({a: _act(world.DOWN) for a in env.agents})  # agent_0 moves down, agent_1 cannot
+    frame = env.render()
+    scale = 224 // 28
+    np.testing.assert_array_equal(frame[4 * scale, 0], [230, 25, 75])  # agent_0's outline moved to y=4
+    np.testing.assert_array_equal(frame[-1, -1], [60, 180, 75])
+    clone = pickle.loads(pickle.dumps(env))
+    a, *_ = env.step({x: _act() for x in env.agents})
+    b, *_ = clone.step({x: _act() for x in clone.agents})
+    for agent in a:
+        for key in a[agent]:
+            np.testing.assert_array_equal(a[agent][key], b[agent][key])
