@@ -1,4 +1,4 @@
-"""agents/env.py: the world as a PettingZoo ParallelEnv."""
+"""agents/env.py, world_env.py and task.py: the world and the paper's task as PettingZoo environments."""
 from __future__ import annotations
 
 import warnings
