@@ -139,6 +139,7 @@ def main(argv=None):
     p.add_argument("--data-dir", default=None)
     p.add_argument("--json", default="", help="write the result as JSON here")
     args = p.parse_args(argv)
+    # long because: CleanRL style, the whole algorithm (rollout, GAE, PPO update) reads top to bottom here
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
