@@ -118,7 +118,7 @@ def check_eval_flags(args: argparse.Namespace) -> None:
 
 
 def _load_for_eval(args):
-    from agents.data import load_dataset
+    from agents.data import load_configured
     from agents.graph import load_graph
     from learner.checkpoint import load_model
     from learner.models import resolve_model
@@ -130,8 +130,8 @@ def _load_for_eval(args):
     # generalization); a model trained with --agents-min / --horizon-min is meant for exactly this
     cfg.agents = args.agents or cfg.agents
     cfg.horizon = args.horizon or cfg.horizon
-    data_dir = args.data_dir or cfg.data_dir or None
-    test = load_dataset(cfg.dataset, False, data_dir, download=args.download).subset(args.test_subset)
+    cfg.data_dir = args.data_dir or cfg.data_dir
+    test = load_configured(cfg, False, download=args.download).subset(args.test_subset)
     graph = load_graph(args.graph or cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
     return net, cfg, test, graph.mix_matrix()
 

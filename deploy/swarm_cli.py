@@ -199,10 +199,10 @@ def cmd_learner(args: argparse.Namespace) -> int:
 
 
 def _fresh_learner(cfg: TrainConfig, swarm: SwarmConfig, graph):
-    from agents.data import load_dataset
+    from agents.data import load_configured
     from learner.server import LearnerNode
 
-    test = load_dataset(cfg.dataset, False, cfg.data_dir or None, cfg.download)  # only for the image shape
+    test = load_configured(cfg, False)  # only for the image shape
     _, channels, height, width = test.images.shape
     node = LearnerNode.fresh(cfg, swarm, graph, channels, height, width, test.classes)
     node.save()  # version 0 on disk first: a restart then resumes above anything published
@@ -214,7 +214,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 def _world(args: argparse.Namespace) -> int:
-    from agents.data import load_dataset
+    from agents.data import load_configured
     from agents.lifecycle import Shutdown
     from bus.node import Stop
     from deploy.cli import write_predictions
@@ -225,8 +225,8 @@ def _world(args: argparse.Namespace) -> int:
     plan = plan_of(args)
     cfg, swarm, evaluating = plan.train, plan.swarm, plan.mode == "eval"
     graph = _graph(cfg)
-    test = load_dataset(cfg.dataset, False, cfg.data_dir or None, cfg.download).subset(cfg.test_subset)
-    train_set = None if evaluating else load_dataset(cfg.dataset, True, cfg.data_dir or None, cfg.download).subset(cfg.train_subset)
+    test = load_configured(cfg, False).subset(cfg.test_subset)
+    train_set = None if evaluating else load_configured(cfg, True).subset(cfg.train_subset)
     wcfg = cfg.world_config()
     _, _, H, W = test.images.shape
     node = WorldNode(graph.n, test.classes, wcfg, swarm, cfg.communicate, seed=cfg.seed, serve_hub=args.serve_hub)

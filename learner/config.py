@@ -46,7 +46,7 @@ class TrainConfig(DictConfig):
     baseline: bool = field(default=False, metadata={"help": "subtract the per-image mean reward over rollouts", "group": "training"})
     seed: int = field(default=0, metadata={"help": "seed of every random choice", "group": "training", "min": 0})
     # data and bookkeeping
-    dataset: str = field(default="mnist", metadata={"help": "mnist, fashion-mnist, kmnist or cifar10", "group": "data"})
+    dataset: str = field(default="mnist", metadata={"help": "mnist, fashion-mnist, kmnist, cifar10, imagefolder:PATH or npz:PATH (your own images, docs/ENV.md)", "group": "data"})
     data_dir: str = field(default="", metadata={"help": "dataset folder", "group": "data"})
     download: bool = field(default=True, metadata={"help": "download the dataset when it is missing", "group": "data"})
     resize: int = field(default=0, metadata={"help": "resize every image to SxS pixels (0 = keep the size)", "group": "data", "min": 0})

@@ -15,7 +15,7 @@ from typing import Any, Callable
 import torch
 from tqdm import tqdm
 
-from agents.data import ImageSet, load_dataset
+from agents.data import ImageSet, load_configured
 from agents.graph import BUILTINS, Graph, is_builtin, load_graph
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
@@ -60,9 +60,9 @@ def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: Image
         raise ValueError(f"--agents-min needs a built-in graph (one of {', '.join(sorted(BUILTINS))}); "
                          f"the graph file {cfg.graph} has a fixed number of agents")
     if train_set is None:
-        train_set = load_dataset(cfg.dataset, True, cfg.data_dir or None, cfg.download)
+        train_set = load_configured(cfg, True)
     if test_set is None:
-        test_set = load_dataset(cfg.dataset, False, cfg.data_dir or None, cfg.download)
+        test_set = load_configured(cfg, False)
     train_set, test_set = train_set.subset(cfg.train_subset), test_set.subset(cfg.test_subset)
     _, channels, height, width = train_set.images.shape
     torch.manual_seed(cfg.seed)

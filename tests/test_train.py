@@ -202,3 +202,22 @@ def test_bad_ranges_and_graph_files_are_refused(tmp_path):
     graph.write_text("0 1\n1 0\n")
     with pytest.raises(ValueError, match="--agents-min needs a built-in graph"):
         prepare(_tiny(graph=str(graph), agents_min=1), None, None)
+
+
+def test_resize_and_grayscale_reach_the_trainer_and_eval(tmp_path):
+    """--resize/--grayscale shape the data the trainer builds its network for, and `maic eval`
+    reloads the test set the same way from the checkpoint's config."""
+    import numpy as np
+
+    from deploy.cli import main
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "rgb.npz"
+    np.savez(path, images=rng.integers(0, 256, (40, 9, 9, 3), dtype=np.uint8), labels=np.arange(40) % 2)
+    cfg = TrainConfig(dataset=f"npz:{path}", resize=6, grayscale=True, window=2, horizon=2, rollouts=1, epochs_walk=1,
+                      epochs_policy=0, batch_size=8, threads=1, progress=False, out=str(tmp_path / "run"))
+    run = prepare(cfg)
+    assert run.train_set.images.shape[1:] == (1, 6, 6)
+    assert (run.net.cfg.channels, run.net.cfg.image_height, run.net.cfg.image_width) == (1, 6, 6)
+    last = train(cfg, run=run, plot=False)
+    assert main(["eval", str(last), "--policies", "greedy"]) == 0
