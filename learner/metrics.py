@@ -17,9 +17,9 @@ def read(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def truncate(path: Path, epochs: int) -> None:
-    """Keep the rows of the first `epochs` epochs (a resumed run rewrites what came after)."""
-    rows = [r for r in read(path) if r.get("epoch", 0) <= epochs]
+def truncate(path: Path, last: int, key: str = "epoch") -> None:
+    """Keep the rows whose `key` is at most `last` (a resumed run rewrites what came after)."""
+    rows = [r for r in read(path) if r.get(key, 0) <= last]
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 

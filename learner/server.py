@@ -15,7 +15,6 @@ for them instead of waiting for the next update. In evaluation it only serves a 
 """
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -97,9 +96,7 @@ class LearnerNode(BusNode):
                    note=f"resumed from {path} (version {saved} saved, now {version})")
         node.epoch = int(info.get("epoch_index", 0))
         node.updates = int(info.get("updates", 0))
-        log_path = path.parent / UPDATES  # updates after the checkpoint are lost: so are their rows
-        kept = [r for r in metrics.read(log_path) if r.get("batch", -1) <= node.last_batch]
-        log_path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        metrics.truncate(path.parent / UPDATES, node.last_batch, key="batch")  # updates after the checkpoint are lost
         return node
 
     @classmethod
