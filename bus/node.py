@@ -30,7 +30,7 @@ class BusTimeout(RuntimeError):
 
 @dataclass(frozen=True)
 class Pub:
-    """A publisher: payloads of `kind` on `key`. Everything is BLOCK (nothing dropped under load;
+    """A publisher on `key` (BusNode.open names it by its payload kind). Everything is BLOCK (nothing dropped under load;
     weights exceed 64 KB and are fragmented); `express` sends at once instead of batching, for the
     per-step messages on the critical path."""
 
