@@ -70,9 +70,11 @@ class SwarmConfig(DictConfig):
     checkpoint_every: int = _f(10, "learner updates between checkpoints", "swarm", min=1)
     robust: bool = _f(False, "loss-robust ratio consensus (running sums); off: every round waits for every payload", "faults")
     restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
+    tls: str = _f("", "secure mode: a folder made by `maic keys`; every process is a client of the router hub over mutual "
+                      "TLS and the hub enforces the graph (default: off; --hub then defaults to tls/127.0.0.1:7447)", "swarm")
 
     def bus(self, serve_hub: bool = False) -> BusConfig:
-        return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config)
+        return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config, tls=self.tls)
 
     def validate(self) -> "SwarmConfig":
         """Every option within what it allows, else a one-line ConfigError naming the flag."""
@@ -85,4 +87,17 @@ class SwarmConfig(DictConfig):
             raise ConfigError("--hub '': give a Zenoh endpoint such as tcp/127.0.0.1:7447")
         if self.zenoh_config and not Path(self.zenoh_config).expanduser().is_file():
             raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file; give a Zenoh JSON5 config file")
+        if self.tls:
+            self._check_tls()
         return self
+
+    def _check_tls(self) -> None:
+        """Secure mode: a keys folder, a tls/ hub (the loopback default becomes tls/127.0.0.1:7447), no JSON5 file."""
+        if not Path(self.tls).expanduser().is_dir():
+            raise ConfigError(f"--tls {self.tls}: no such folder; make one with `maic keys DIR --agents N`")
+        if self.zenoh_config:
+            raise ConfigError(f"--tls with --zenoh-config {self.zenoh_config}: choose one (--tls builds the sessions itself)")
+        if self.hub == DEFAULT_HUB:
+            self.hub = "tls/" + DEFAULT_HUB.split("/", 1)[1]
+        if self.hub != "auto" and not self.hub.startswith("tls/"):
+            raise ConfigError(f"--hub {self.hub}: secure mode (--tls) dials the hub over TLS; give tls/HOST:PORT")

@@ -8,12 +8,12 @@ nothing of the model.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Hashable, TypeVar
 
 from bus import keys, wire
 from bus.mailbox import Mailbox
-from bus.session import BusConfig, close_session, open_session
+from bus.session import BusConfig, close_session, identity_of, open_session
 
 log = logging.getLogger("maic.bus")
 
@@ -52,7 +52,7 @@ class Sub:
 class BusNode:
     def __init__(self, run: str, bus: BusConfig, role: str, index: int = 0, owner: str = ""):
         self.run = keys.check_run(run)
-        self.bus = bus
+        self.bus = replace(bus, identity=identity_of(role, index)) if bus.tls and not bus.identity else bus  # secure mode
         self.role, self.index = role, index
         self.box = Mailbox()
         self.drops = wire.Drops(owner or role)

@@ -9,6 +9,12 @@ supervisor; `maic world` hosts it by default when run alone. No zenohd binary is
 Several hosts: a Zenoh JSON5 config file (`--zenoh-config FILE`, else $ZENOH_CONFIG) is used as
 it is; deploy/zenoh/ has a router-mode hub and a TLS peer.
 
+Secure mode (`tls` set, a folder made by `maic keys`): the session is a Zenoh **client** of a
+router hub (`hub` = tls/HOST:PORT) over mutual TLS, presenting `<tls>/<identity>.crt`; the hub
+(`open_hub`) checks every certificate against `<tls>/ca.crt` and applies the access control of
+bus/acl.py by the certificate's common name. Client mode, because peers that mesh by gossip talk
+directly and bypass the router's access control.
+
 Pitfalls measured here: a process whose session is still open with a callback subscriber never
 exits, so `open_session` registers the close with threading's exit hooks (plain atexit runs too
 late) and callers close in `finally`; a child forked after its parent opened a session hangs, so
@@ -38,6 +44,8 @@ class BusConfig:
     serve_hub: bool = False  # listen on `hub` (this process is the rendezvous)
     zenoh_config: str = ""  # a Zenoh JSON5 file used as it is (default: $ZENOH_CONFIG, else loopback)
     listen: str = "tcp/127.0.0.1:0"  # extra listener so that gossip can mesh the peers ("" = none)
+    tls: str = ""  # secure mode: a folder made by `maic keys`; the session is a client of the router hub at `hub` over mTLS
+    identity: str = ""  # secure mode: the certificate presented: world, learner, supervisor, observer, agent-<i>
 
 
 class BusError(RuntimeError):
@@ -56,6 +64,8 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
             return zenoh.Config.from_file(path)
         except Exception as exc:  # zenoh raises ZError for unreadable or invalid files
             raise BusError(f"zenoh config {path}: {exc}; fix the file or name another with --zenoh-config / $ZENOH_CONFIG") from None
+    if cfg.tls:
+        return secure_config(cfg)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -69,6 +79,75 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     return conf
 
 
+def identity_of(role: str, index: int = 0) -> str:
+    """The certificate name of a process: "agent-3" for agent 3, else the role."""
+    return f"agent-{int(index)}" if role == "agent" else role
+
+
+def identities(agents: int) -> list[str]:
+    """Every identity of an N-agent swarm (the certificates `maic keys` writes besides the hub's)."""
+    return ["world", "learner", "supervisor", "observer"] + [identity_of("agent", i) for i in range(agents)]
+
+
+def tls_files(folder: str, name: str) -> dict[str, str]:
+    """The CA, certificate and key paths of identity `name` in a `maic keys` folder; BusError naming a missing one."""
+    root = os.path.abspath(os.path.expanduser(folder))
+    paths = {"ca": os.path.join(root, "ca.crt"), "crt": os.path.join(root, f"{name}.crt"), "key": os.path.join(root, f"{name}.key")}
+    for path in paths.values():
+        if not os.path.isfile(path):
+            raise BusError(f"--tls {folder}: no {os.path.basename(path)} for identity {name!r}; make the keys with "
+                           f"`maic keys {folder} --agents N`")
+    return paths
+
+
+def _tls_link(conf: zenoh.Config, files: dict[str, str], side: str) -> None:
+    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(files["ca"]))
+    conf.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(files["crt"]))
+    conf.insert_json5(f"transport/link/tls/{side}_private_key", json.dumps(files["key"]))
+    conf.insert_json5("transport/link/tls/enable_mtls", "true")  # both sides: without it no certificate is sent
+
+
+def secure_config(cfg: BusConfig) -> zenoh.Config:
+    """A client of the router hub `cfg.hub` (tls/HOST:PORT), authenticated by `cfg.identity`'s certificate."""
+    if not cfg.hub.startswith("tls/"):
+        raise BusError(f"--hub {cfg.hub}: secure mode dials the hub over TLS; give tls/HOST:PORT")
+    if not cfg.identity:
+        raise BusError("secure mode: no identity to present (world, learner, supervisor, observer or agent-<i>)")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([cfg.hub]))
+    _tls_link(conf, tls_files(cfg.tls, cfg.identity), "connect")
+    return conf
+
+
+def hub_config(cfg: BusConfig, access_control: dict, name: str = "hub") -> zenoh.Config:
+    """The secure hub: a router listening on `cfg.hub` over mutual TLS with certificate `name`,
+    enforcing `access_control` (bus/acl.py) on its clients."""
+    if not cfg.hub.startswith("tls/"):
+        raise BusError(f"--hub {cfg.hub}: a secure hub listens over TLS; give tls/HOST:PORT")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([cfg.hub]))
+    _tls_link(conf, tls_files(cfg.tls, name), "listen")
+    conf.insert_json5("access_control", json.dumps(access_control))
+    return conf
+
+
+def open_hub(cfg: BusConfig, access_control: dict) -> zenoh.Session:
+    """Open the secure hub (a router session in this process); BusError with the fix if the port is taken."""
+    conf = hub_config(cfg, access_control)
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:
+        cause = re.sub(r"\s+at \S+\.rs:\d+\.?", "", " ".join(str(exc).split()))
+        raise BusError(f"cannot open the secure hub on {cfg.hub}: {cause}; is another hub serving it? choose a free "
+                       f"--hub tls/HOST:PORT") from None
+    _close_at_exit(session)
+    return session
+
+
 def open_session(cfg: BusConfig) -> zenoh.Session:
     """Open a session whose close is also hooked into threading's shutdown (before atexit)."""
     try:
@@ -79,6 +158,9 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         where = config_file(cfg) or (f"listening on {cfg.hub}" if cfg.serve_hub else f"hub {cfg.hub}")
         if config_file(cfg):
             fix = "check the endpoints in that file"
+        elif cfg.tls:
+            fix = (f"is the secure hub up at {cfg.hub}, and were {cfg.tls}'s keys made by the same `maic keys` "
+                   f"as the hub's (same CA, a hub certificate naming that address)?")
         elif cfg.serve_hub:
             fix = "is another maic world or swarm serving it? stop it, or choose a free --hub tcp/127.0.0.1:PORT"
         else:

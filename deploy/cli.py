@@ -20,7 +20,7 @@ from agents.data import DataError, data_dir
 from agents.graph import GraphError
 from agents.swarm_config import GROUPS, POLICIES, ConfigError
 from bus.session import BusError
-from deploy import experiment_cli, swarm_cli
+from deploy import experiment_cli, keys, swarm_cli
 from learner.checkpoint import CheckpointError
 from learner.config import TrainConfig
 from learner.tensorboard import TensorBoardMissing
@@ -28,7 +28,7 @@ from learner.world_node import WorldError
 
 __version__ = "0.1.0"  # the fallback of --version without installed metadata; pyproject.toml's version
 USER_ERRORS = (DataError, GraphError, CheckpointError, ValueError, FileNotFoundError, FileExistsError, BusError, WorldError,
-               TensorBoardMissing)
+               TensorBoardMissing, keys.KeysMissing)
 HINTS = {  # the fix, where the exception's own message names only the cause
     WorldError: "check that every process runs with the same --run and --hub, or raise --join-timeout",
 }
@@ -222,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_show)
 
     swarm_cli.add_commands(sub, eval_flags)
+    keys.add_command(sub)
     experiment_cli.add_commands(sub, eval_flags)
     return parser
 

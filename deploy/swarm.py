@@ -152,13 +152,23 @@ def shutdown(children: list[Child]) -> None:
             c.proc.wait()
 
 
-def launch(plan: SwarmPlan) -> int:
-    """Host the hub, run the swarm, return its exit code."""
+def launch(plan: SwarmPlan, secure: bool = False) -> int:
+    """Host the hub, run the swarm, return its exit code; `secure` without --tls: fresh keys in a temporary folder."""
     install()
+    keys_dir = None
+    if secure and not plan.swarm.tls:
+        from deploy.keys import make_keys
+
+        keys_dir = tempfile.mkdtemp(prefix="maic-keys-")
+        make_keys(keys_dir, plan.train.agents)
+        plan.swarm.tls = keys_dir
     try:
         return _launch(plan)
     except Shutdown:  # Ctrl-C before the children were started
         return 130
+    finally:
+        if keys_dir:
+            shutil.rmtree(keys_dir, ignore_errors=True)
 
 
 def _launch(plan: SwarmPlan) -> int:
@@ -166,6 +176,14 @@ def _launch(plan: SwarmPlan) -> int:
     session = None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"
+    elif swarm.tls:  # secure mode: a router hub over mutual TLS, the graph its access control
+        from agents.graph import load_graph
+        from deploy.hub import open_secure_hub
+
+        if swarm.hub == "auto":
+            swarm.hub = f"tls/127.0.0.1:{free_port()}"
+        session = open_secure_hub(swarm, load_graph(plan.train.graph, plan.train.agents, need_strong=plan.train.agents > 1))
+        where = f"secure hub {swarm.hub}"
     else:
         if swarm.hub == "auto":
             swarm.hub = f"tcp/127.0.0.1:{free_port()}"

@@ -47,6 +47,9 @@ def add_commands(sub, eval_flags=None) -> None:
     p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
     p.add_argument("--summary", default="", help="write the world's figures (accuracy, episodes/s, latencies) as JSON")
     p.add_argument("--resume", action="store_true", help="--train: the learner resumes from --out's last.pt")
+    p.add_argument("--secure", action="store_true",
+                   help="secure mode with fresh keys (a temporary CA, unless --tls DIR names keys): every process a client "
+                        "of the supervisor's router hub over mutual TLS, the graph enforced by its access control")
     p.set_defaults(func=cmd_swarm, hub="auto")
 
     p = sub.add_parser("agent", help="one agent process")
@@ -158,7 +161,9 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     setup_logging("swarm")
     plan = plan_of(args)
     _graph(plan.train)  # refuse a bad graph before anything starts
-    exit_now(launch(plan))
+    if args.secure and plan.swarm.zenoh_config:
+        raise ConfigError(f"--secure with --zenoh-config {plan.swarm.zenoh_config}: choose one (--secure builds the sessions itself)")
+    exit_now(launch(plan, secure=args.secure))
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -218,6 +223,7 @@ def _world(args: argparse.Namespace) -> int:
     from agents.lifecycle import Shutdown
     from bus.node import Stop
     from deploy.cli import write_predictions
+    from deploy.hub import hosting
     from learner.evaluate import eval_poses
     from learner.world_node import WorldError, WorldNode
 
@@ -229,10 +235,11 @@ def _world(args: argparse.Namespace) -> int:
     train_set = None if evaluating else load_configured(cfg, True).subset(cfg.train_subset)
     wcfg = cfg.world_config()
     _, _, H, W = test.images.shape
-    node = WorldNode(graph.n, test.classes, wcfg, swarm, cfg.communicate, seed=cfg.seed, serve_hub=args.serve_hub)
+    # secure mode: the hub is a router of its own in this process (deploy/hub.py); the world is one of its clients
+    node = WorldNode(graph.n, test.classes, wcfg, swarm, cfg.communicate, seed=cfg.seed, serve_hub=args.serve_hub and not swarm.tls)
     summary: dict = {"mode": plan.mode, "agents": graph.n, "graph": graph.source}
     try:
-        with node:
+        with hosting(swarm, graph, args.serve_hub), node:
             node.wait_members()
             node.wait_version()
             test_poses = eval_poses(wcfg, len(test), graph.n, H, W, cfg.seed)
