@@ -9,8 +9,8 @@ forwards to it leaves on **egress**, so
   - saying something = `put` (or `liveliness_token`, `declare_queryable`, `reply`, `query`) ingress
     on the speaker's own keys only;
   - hearing something = `declare_subscriber` ingress (the wish) and `put` egress (the data) on the
-    keys the listener may hear: a subscription wider than that (maic/<run>/**) is accepted and
-    filtered per sample, so nothing outside the rule ever reaches it;
+    keys the listener may hear: a subscription wider than those (maic/<run>/**) is not declared
+    onwards, and each sample is checked on its way out, so the session receives nothing else;
   - `declare_subscriber` / `declare_queryable` egress on maic/<run>/** lets a publisher or querier
     learn where its listeners are (without it a publisher that connected first reaches nobody);
     it carries key expressions, never data.
