@@ -1,0 +1,76 @@
+"""A swarm across hosts, simulated with Linux network namespaces (deploy/netns.py): the world and
+the learner on one host, each agent on its own, joined by a bridge on 192.0.2.0/24; plain (router
+hub + peers, each with its own Zenoh config file) and secure (mutual TLS clients of the world's
+hub). Both predict exactly like the vectorized evaluator. Skipped, with the reason, where network
+namespaces cannot be made (not root, no iproute2, a sandbox)."""
+from __future__ import annotations
+
+import os
+import subprocess
+
+import pytest
+
+from deploy import netns
+
+COUNT = 200
+
+
+@pytest.fixture(scope="module")
+def available():
+    why = netns.reason_unavailable()
+    if why:
+        pytest.skip(f"network namespaces unavailable here: {why}")
+
+
+@pytest.fixture
+def prefix(available):
+    """A prefix unique to this test; whatever namespace still carries it afterwards is deleted (and is a failure)."""
+    name = f"mt{os.getpid() % 100000}"
+    yield name
+    left = netns.leftovers(name)
+    for ns in left:
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+    assert not left, f"namespaces left behind: {left}"
+
+
+@pytest.fixture(scope="module")
+def expected(mnist_dir, available):
+    from agents.data import load_dataset
+    from agents.graph import load_graph
+    from learner.checkpoint import load_model
+    from learner.config import TrainConfig
+    from learner.evaluate import evaluate
+    from learner.models import resolve_model
+
+    test = load_dataset("mnist", False, mnist_dir, download=False)
+    net, data = load_model(resolve_model("mnist-f4t7"))
+    cfg = TrainConfig.from_dict(data["config"])
+    ev = evaluate(net, test.images[:COUNT], test.labels[:COUNT], load_graph("complete", 2).mix_matrix(), cfg.world_config(), 2,
+                  "greedy", seed=0, communicate=cfg.communicate)
+    return test.labels[:COUNT].tolist(), ev.predicted.tolist()
+
+
+@pytest.mark.parametrize("mode", ["plain", "secure"])
+def test_a_swarm_across_namespaced_hosts_predicts_like_the_evaluator(mode, prefix, expected, tmp_path, capfd):
+    from test_swarm import read_predictions
+
+    pred = tmp_path / "pred.csv"
+    argv = ["--eval", "mnist-f4t7", "--agents", "2", "--graph", "complete", "--test-subset", str(COUNT),
+            "--predictions", str(pred), "--prefix", prefix] + (["--secure"] if mode == "secure" else [])
+    assert netns.main(argv) == 0, capfd.readouterr().err
+    assert read_predictions(pred) == expected
+    err = capfd.readouterr().err
+    assert f"{prefix}-h0=192.0.2.1, {prefix}-h1=192.0.2.2, {prefix}-h2=192.0.2.3, {mode}" in err
+    assert not netns.leftovers(prefix)
+
+
+def test_the_namespaces_are_deleted_when_the_run_fails(prefix, tmp_path):
+    with pytest.raises(RuntimeError, match="boom"):
+        with netns.Hosts(2, prefix) as hosts:
+            assert set(hosts.names) <= set(netns.leftovers(prefix))
+            out = subprocess.run(hosts.argv(1, ["ip", "-4", "-o", "addr", "show", "dev", "eth0"]), capture_output=True, text=True)
+            assert "192.0.2.2/24" in out.stdout
+            root = subprocess.run(["ip", "-4", "-o", "addr", "show"], capture_output=True, text=True).stdout
+            assert "192.0.2." not in root  # addresses only inside the namespaces
+            raise RuntimeError("boom")
+    assert not netns.leftovers(prefix)
