@@ -64,13 +64,19 @@ def test_a_swarm_across_namespaced_hosts_predicts_like_the_evaluator(mode, prefi
     assert not netns.leftovers(prefix)
 
 
+def _root_network() -> tuple[str, str]:
+    addrs = subprocess.run(["ip", "-o", "addr", "show"], capture_output=True, text=True).stdout
+    links = subprocess.run(["ip", "-o", "link", "show"], capture_output=True, text=True).stdout
+    return addrs, links
+
+
 def test_the_namespaces_are_deleted_when_the_run_fails(prefix, tmp_path):
+    before = _root_network()
     with pytest.raises(RuntimeError, match="boom"):
         with netns.Hosts(2, prefix) as hosts:
             assert set(hosts.names) <= set(netns.leftovers(prefix))
             out = subprocess.run(hosts.argv(1, ["ip", "-4", "-o", "addr", "show", "dev", "eth0"]), capture_output=True, text=True)
             assert "192.0.2.2/24" in out.stdout
-            root = subprocess.run(["ip", "-4", "-o", "addr", "show"], capture_output=True, text=True).stdout
-            assert "192.0.2." not in root  # addresses only inside the namespaces
+            assert _root_network() == before  # no link, no address outside the namespaces (the bridge has one of its own)
             raise RuntimeError("boom")
     assert not netns.leftovers(prefix)
