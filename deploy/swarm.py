@@ -152,23 +152,13 @@ def shutdown(children: list[Child]) -> None:
             c.proc.wait()
 
 
-def launch(plan: SwarmPlan, secure: bool = False) -> int:
-    """Host the hub, run the swarm, return its exit code; `secure` without --tls: fresh keys in a temporary folder."""
+def launch(plan: SwarmPlan) -> int:
+    """Host the hub, run the swarm, return its exit code."""
     install()
-    keys_dir = None
-    if secure and not plan.swarm.tls:
-        from deploy.keys import make_keys
-
-        keys_dir = tempfile.mkdtemp(prefix="maic-keys-")
-        make_keys(keys_dir, plan.train.agents)
-        plan.swarm.tls = keys_dir
     try:
         return _launch(plan)
     except Shutdown:  # Ctrl-C before the children were started
         return 130
-    finally:
-        if keys_dir:
-            shutil.rmtree(keys_dir, ignore_errors=True)
 
 
 def _launch(plan: SwarmPlan) -> int:

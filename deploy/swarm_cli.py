@@ -10,7 +10,9 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 from agents.swarm_config import ConfigError, SwarmConfig
@@ -163,7 +165,18 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     _graph(plan.train)  # refuse a bad graph before anything starts
     if args.secure and plan.swarm.zenoh_config:
         raise ConfigError(f"--secure with --zenoh-config {plan.swarm.zenoh_config}: choose one (--secure builds the sessions itself)")
-    exit_now(launch(plan, secure=args.secure))
+    keys_dir = ""
+    if args.secure and not plan.swarm.tls:  # fresh keys for this run only, in a 0700 temporary folder
+        from deploy.keys import make_keys
+
+        keys_dir = plan.swarm.tls = tempfile.mkdtemp(prefix="maic-keys-")
+        make_keys(keys_dir, plan.train.agents)
+    try:
+        rc = launch(plan)
+    finally:
+        if keys_dir:
+            shutil.rmtree(keys_dir, ignore_errors=True)
+    exit_now(rc)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:

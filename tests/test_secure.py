@@ -281,3 +281,21 @@ def test_secure_swarm_trains(swarm, tmp_path):
     assert [r["stage"] for r in rows][-1] == 2
     keys = s.wait_line(r"mutual TLS with the keys of (\S+),")[1].group(1)
     assert not Path(keys).exists()  # the temporary keys of --secure are gone with the swarm
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--tls", "/nonexistent/keys"], "--tls /nonexistent/keys: no such folder; make one with `maic keys DIR --agents N`"),
+    (["--tls", "KEYS", "--hub", "tcp/127.0.0.1:7448"], "--hub tcp/127.0.0.1:7448: secure mode (--tls) dials the hub over TLS"),
+    (["--secure", "--zenoh-config", "CONF"], "--secure with --zenoh-config"),
+])
+def test_bad_secure_options_are_one_line_errors(flags, message, keys_dir, tmp_path, capsys, monkeypatch):
+    import deploy.swarm
+    from deploy.cli import main
+
+    conf = tmp_path / "z.json5"
+    conf.write_text("{}")
+    flags = [str(keys_dir) if f == "KEYS" else str(conf) if f == "CONF" else f for f in flags]
+    monkeypatch.setattr(deploy.swarm, "launch", lambda plan: pytest.fail("the swarm was launched"))
+    assert main(["swarm", "--eval", "mnist-f4t7", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
