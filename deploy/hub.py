@@ -2,12 +2,14 @@
 
 `maic swarm --secure` hosts it in the supervisor; `maic world --tls DIR` hosts it in the world
 process (unless --no-serve-hub), beside the world's own client session, which it filters like any
-other. bus/acl.py writes the rules from the graph's in-neighbour lists.
+other; `maic hub` hosts it alone (a host of its own, or `--print-acl` for a zenohd router's
+config). bus/acl.py writes the rules from the graph's in-neighbour lists.
 """
 from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 from typing import Iterator
 
 from agents.graph import Graph
@@ -28,6 +30,20 @@ def open_secure_hub(swarm: SwarmConfig, graph: Graph):
     log.info("secure hub on %s: mutual TLS with the keys of %s, access control from graph %s", swarm.hub, swarm.tls,
              graph.source)
     return session
+
+
+def serve(swarm: SwarmConfig, graph: Graph) -> int:
+    """`maic hub`: host the secure hub until SIGTERM or Ctrl-C (then exit 0: stopping a hub is its normal end)."""
+    from agents.lifecycle import Shutdown
+
+    session = open_secure_hub(swarm, graph)
+    try:
+        threading.Event().wait()
+    except Shutdown:
+        log.info("hub: stopped")
+    finally:
+        close_session(session)
+    return 0
 
 
 @contextlib.contextmanager

@@ -68,6 +68,11 @@ def add_commands(sub, eval_flags=None) -> None:
     p.add_argument("--summary", default="", help="write the world's figures as JSON")
     p.set_defaults(func=cmd_world)
 
+    p = sub.add_parser("hub", help="secure mode: the router hub alone (mutual TLS, the graph as its access control)")
+    _common(p, train_flags=False)
+    p.add_argument("--print-acl", action="store_true", help="print the hub's access_control config as JSON and exit")
+    p.set_defaults(func=cmd_hub)
+
     p = sub.add_parser("learner", help="the learner process (replay, updates, weights)")
     _mode(p)
     _common(p)
@@ -190,6 +195,20 @@ def cmd_agent(args: argparse.Namespace) -> int:
     except Shutdown as exc:
         rc = 128 + exc.signum
     exit_now(rc)
+
+
+def cmd_hub(args: argparse.Namespace) -> int:
+    from deploy.hub import graph_rules, serve
+
+    plan = plan_of(args, needs_mode=False)
+    graph = _graph(plan.train)
+    if args.print_acl:
+        print(json.dumps(graph_rules(plan.swarm, graph), indent=1))
+        return 0
+    if not plan.swarm.tls:
+        raise ConfigError("maic hub: --tls DIR is required (a folder made by `maic keys DIR --agents N`)")
+    _process("hub", args)
+    exit_now(serve(plan.swarm, graph))
 
 
 def cmd_learner(args: argparse.Namespace) -> int:

@@ -39,12 +39,12 @@ def keys_dir(tmp_path_factory) -> Path:
 
 
 class Hub:
-    """A secure hub for RING4 and the client sessions opened against it (all closed at the end)."""
+    """A secure hub for RING4 (or the one at `endpoint`) and the client sessions opened against it (all closed at the end)."""
 
-    def __init__(self, keys: Path):
+    def __init__(self, keys: Path, endpoint: str = ""):
         self.keys = keys
-        self.endpoint = f"tls/127.0.0.1:{free_port()}"
-        self.router = open_hub(BusConfig(hub=self.endpoint, tls=str(keys)), access_control(RUN, RING4))
+        self.endpoint = endpoint or f"tls/127.0.0.1:{free_port()}"
+        self.router = None if endpoint else open_hub(BusConfig(hub=self.endpoint, tls=str(keys)), access_control(RUN, RING4))
         self.sessions: list = []
         self.got: dict[str, list[tuple[str, bytes]]] = {}
         self.cond = threading.Condition()
@@ -299,3 +299,36 @@ def test_bad_secure_options_are_one_line_errors(flags, message, keys_dir, tmp_pa
     assert main(["swarm", "--eval", "mnist-f4t7", *flags]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+def test_maic_hub_serves_the_graph_alone_and_prints_its_acl(keys_dir, tmp_path, capsys):
+    import subprocess
+
+    from deploy.cli import main
+
+    assert main(["hub", "--print-acl", "--agents", "3", "--graph", "directed-ring", "--run", "x"]) == 0
+    acl = json.loads(capsys.readouterr().out)
+    rules = {r["id"]: r for r in acl["rules"]}
+    heard = rules["agent-1-data"]["key_exprs"]
+    assert "maic/x/agent/0/msg" in heard and not any(k.startswith("maic/x/agent/2/") for k in heard)
+    assert acl["default_permission"] == "deny" and {"cert_common_names": ["agent-1"], "id": "agent-1-cert"} in acl["subjects"]
+
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    hub = subprocess.Popen([sys.executable, "-m", "deploy.cli", "hub", "--agents", "4", "--graph", "directed-ring", "--run", RUN,
+                            "--tls", str(keys_dir), "--hub", endpoint], stderr=subprocess.PIPE, text=True)
+    try:
+        assert "secure hub on" in hub.stderr.readline()
+        h = Hub(keys_dir, endpoint)  # the probes' helper, against that process's hub
+        try:
+            h.listen(h.client("agent-1"), "agent 1", key("agent/0/msg"))
+            agent0, agent2 = h.client("agent-0"), h.client("agent-2")
+            time.sleep(SETTLE)
+            agent2.put(key("agent/0/msg"), b"forged")
+            agent0.put(key("agent/0/msg"), b"real")
+            h.wait_for("agent 1", (key("agent/0/msg"), b"real"))
+            assert h.heard("agent 1") == [(key("agent/0/msg"), b"real")]
+        finally:
+            h.close()
+    finally:
+        hub.terminate()
+        assert hub.wait(10) == 0
