@@ -95,12 +95,17 @@ CHOICES = ("sample", "greedy", "replay")
 
 
 def choose(logits: torch.Tensor, how: str, generator: torch.Generator | None = None,
-           recorded: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+           recorded: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(action, log π(action)) per row from the policy's logits (rows, actions): drawn from π
     ("sample"), its argmax ("greedy") or the `recorded` one ("replay", the learner's). The action
-    never carries a gradient; log π does, for the policy-gradient term."""
+    never carries a gradient; log π does, for the policy-gradient term. With `noise` (rows,) of
+    uniforms in [0, 1), "sample" inverts π's CDF instead of drawing: a caller that drew the noise
+    for a whole batch can hand any slice of it to any process (data-parallel training)."""
     logp_all = torch.log_softmax(logits, dim=1)
-    if how == "sample":
+    if how == "sample" and noise is not None:
+        cdf = logp_all.detach().exp().cumsum(dim=1)
+        a = (cdf < noise[:, None]).sum(dim=1).clamp_max(logits.shape[1] - 1)
+    elif how == "sample":
         a = torch.multinomial(logp_all.detach().exp(), 1, generator=generator).squeeze(1)
     elif how == "greedy":
         a = logp_all.detach().argmax(dim=1)

@@ -5,6 +5,10 @@ MNIST's shape, so it needs no dataset. Prints one JSON line. The figure is the b
 timed blocks of --batches updates each, so a busy neighbour process inflates it less.
 
     python benchmarks/train_throughput.py --agents 2 --window 4 --horizon 7 --rollouts 4 --batch-size 64 --stage 1
+    python benchmarks/train_throughput.py ... --threads 1 --nproc 2 --plain   # data-parallel, vs the plain reference
+
+`--nproc P` runs P data-parallel processes of --threads threads each (learner/distributed.py);
+`--plain` times benchmarks/plain_reference.py in the same run on the same number of cores.
 """
 from __future__ import annotations
 
@@ -20,6 +24,8 @@ from agents import world
 from deploy.cli import add_config_flags, config_from_args
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import rollout
+from learner.config import TrainConfig
+from learner.distributed import SINGLE, Group, from_environment, launch
 from learner.train import make_optimizer, prepare
 from agents.data import ImageSet
 
@@ -40,52 +46,120 @@ def peak_matmul_flops(size: int = 2048, reps: int = 10) -> float:
     return 2 * size**3 / best
 
 
+def timed(update, batches: int, repeats: int, sync=lambda: None) -> float:
+    """Seconds per update: the best of `repeats` blocks of `batches` updates (after a warm-up)."""
+    for _ in range(5):
+        update()
+    best = float("inf")
+    for _ in range(repeats):
+        sync()
+        t = time.perf_counter()
+        for _ in range(batches):
+            update()
+        sync()
+        best = min(best, (time.perf_counter() - t) / batches)
+    return best
+
+
+def maic_update(cfg, stage: int, group: Group = SINGLE):
+    """maic's own update (learner/train.py's operations) on this process's share of a batch."""
+    gen = torch.Generator().manual_seed(0)
+    fake = ImageSet(torch.rand(cfg.batch_size * 4, 1, 28, 28, generator=gen),
+                    torch.randint(0, 10, (cfg.batch_size * 4,), generator=gen), 10, "random")
+    run = prepare(cfg, fake, fake)
+    net, wcfg = run.net, cfg.world_config()
+    opt = make_optimizer(net, stage, cfg)
+    trained = [p for p in net.parameters() if p.requires_grad]
+    policy = "uniform" if stage == 1 else "sample"
+    B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
+    mine = group.share(B)
+
+    def update() -> None:
+        idx = torch.randint(0, len(fake), (B,), generator=gen)[mine]
+        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)[mine]
+        out = rollout(net, fake.images[idx], p0, run.mix, wcfg, policy, generator=gen)
+        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, fake.labels[idx], cfg.reward), cfg.baseline)
+        opt.zero_grad(set_to_none=True)
+        (loss * (len(idx) / B)).backward()
+        group.sum_gradients(trained)
+        opt.step()
+
+    return update
+
+
+def plain_update(cfg, stage: int):
+    """benchmarks/plain_reference.py's update, same sizes and batch."""
+    import plain_reference as plain
+
+    gen = torch.Generator().manual_seed(0)
+    net, opt = plain.make(cfg.window, stage, hidden=cfg.hidden, message=cfg.message, conv1=cfg.conv1, conv2=cfg.conv2)
+    images, labels = torch.rand(cfg.batch_size, 1, 28, 28, generator=gen), torch.randint(0, 10, (cfg.batch_size,), generator=gen)
+    mix = torch.full((cfg.agents, cfg.agents), 1.0 / cfg.agents)
+    wcfg = cfg.world_config()
+    B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
+    return lambda: plain.update(net, opt, images, labels,
+                                world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2),
+                                mix, cfg.horizon, cfg.window, stage, gen)
+
+
+def flops_of(update) -> int:
+    with FlopCounterMode(display=False) as counter:
+        update()
+    return counter.get_total_flops()
+
+
+def measure(config: dict, stage: int, batches: int, repeats: int, out: dict) -> None:
+    """In each process of the group (or alone): time maic's update; rank 0 fills `out`."""
+    cfg = TrainConfig.from_dict(config)
+    group = from_environment(cfg.device) or SINGLE
+    torch.set_num_threads(max(1, cfg.threads))
+    update = maic_update(cfg, stage, group)
+    flops = flops_of(update) * group.size  # every process does its share
+    best = timed(update, batches, repeats, group.barrier)
+    if group.main:
+        out.update(images_per_s=round(cfg.batch_size / best, 1), ms_per_update=round(best * 1e3, 2),
+                   model_gflop_per_update=round(flops / 1e9, 4), achieved_gflop_s=round(flops / best / 1e9, 2))
+
+
 def main() -> None:
+    # long because: the options, the measurements and the one JSON line they make, in order
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_flags(parser, only=OPTIONS)
     parser.add_argument("--stage", type=int, choices=(1, 2), default=1)
     parser.add_argument("--batches", type=int, default=30, help="updates per timed block")
     parser.add_argument("--repeats", type=int, default=5, help="timed blocks; the best counts")
+    parser.add_argument("--nproc", type=int, default=1, help="data-parallel processes (learner/distributed.py), --threads each")
+    parser.add_argument("--plain", action="store_true", help="also time benchmarks/plain_reference.py in the same run")
     args = parser.parse_args()
     cfg = config_from_args(args)
-    gen = torch.Generator().manual_seed(0)
-    fake = ImageSet(torch.rand(cfg.batch_size * 4, 1, 28, 28, generator=gen), torch.randint(0, 10, (cfg.batch_size * 4,), generator=gen), 10, "random")
-    run = prepare(cfg, fake, fake)
-    net, wcfg = run.net, cfg.world_config()
-    opt = make_optimizer(net, args.stage, cfg)
-    policy = "uniform" if args.stage == 1 else "sample"
-    B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
-
-    def update() -> None:
-        idx = torch.randint(0, len(fake), (B,), generator=gen)
-        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)
-        out = rollout(net, fake.images[idx], p0, run.mix, wcfg, policy, generator=gen)
-        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, fake.labels[idx], cfg.reward), cfg.baseline)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    for _ in range(5):
-        update()
-    with FlopCounterMode(display=False) as counter:
-        update()
-    flops_per_update = counter.get_total_flops()
-    best = float("inf")
-    for _ in range(args.repeats):
-        t = time.perf_counter()
-        for _ in range(args.batches):
-            update()
-        best = min(best, (time.perf_counter() - t) / args.batches)
+    threads = cfg.threads or torch.get_num_threads()
+    cfg.threads = threads
     peak = peak_matmul_flops()
-    print(json.dumps({
-        "stage": args.stage, "agents": N, "window": cfg.window, "stride": cfg.stride or cfg.window, "horizon": cfg.horizon,
-        "rollouts": R, "batch_size": B, "conv": [cfg.conv1, cfg.conv2],
-        "images_per_s": round(B / best, 1), "ms_per_update": round(best * 1e3, 2),
-        "model_gflop_per_update": round(flops_per_update / 1e9, 4),
-        "achieved_gflop_s": round(flops_per_update / best / 1e9, 2), "peak_matmul_gflop_s": round(peak / 1e9, 1),
-        "fraction_of_peak": round(flops_per_update / best / peak, 4),
-        "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
-    }))
+    out = {
+        "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "stride": cfg.stride or cfg.window,
+        "horizon": cfg.horizon, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size, "conv": [cfg.conv1, cfg.conv2],
+        "nproc": args.nproc, "threads": threads, "peak_matmul_gflop_s": round(peak / 1e9, 1),
+        "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+    }
+    if args.plain:
+        torch.set_num_threads(threads * args.nproc)  # the same cores the maic run gets
+        update = plain_update(cfg, args.stage)
+        flops = flops_of(update)
+        best = timed(update, args.batches, args.repeats)
+        out.update(plain_images_per_s=round(cfg.batch_size / best, 1), plain_threads=threads * args.nproc,
+                   plain_gflop_s=round(flops / best / 1e9, 2))
+    if args.nproc > 1:
+        import multiprocessing
+
+        shared = multiprocessing.Manager().dict()
+        launch(args.nproc, measure, cfg.to_dict(), args.stage, args.batches, args.repeats, shared)
+        out.update(dict(shared))
+    else:
+        measure(cfg.to_dict(), args.stage, args.batches, args.repeats, out)
+    out["fraction_of_peak"] = round(out["achieved_gflop_s"] * 1e9 / peak, 4)
+    if args.plain:
+        out["speedup_over_plain"] = round(out["images_per_s"] / out["plain_images_per_s"], 3)
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import re
 import sys
 from dataclasses import MISSING, fields
@@ -90,19 +91,41 @@ def config_from_args(args: argparse.Namespace, cls=TrainConfig):
     return cls.from_dict(vars(args))
 
 
+def report_epoch(row: dict) -> None:
+    parts = [f"epoch {row['epoch']} (stage {row['stage']})", f"{row['images_per_s']:.0f} img/s"]
+    parts += [f"{k[5:]} {100 * v:.2f}%" for k, v in row.items() if k.startswith("test_")]
+    print("  " + ", ".join(parts), file=sys.stderr, flush=True)
+
+
+def train_process(config: dict, resume: bool) -> Path | None:
+    """`maic train` in one process of a data-parallel group (--nproc, torchrun) or alone; module-level,
+    since spawned processes find it by name. Rank 0 reports and returns the checkpoint's path."""
+    from learner.distributed import SINGLE, device_of, from_environment
+    from learner.train import train
+
+    cfg = TrainConfig.from_dict(config)
+    group = from_environment(cfg.device) or SINGLE
+    cfg.device = device_of(group, cfg.device)
+    if group.size > 1 and cfg.threads == 0:  # P processes share the cores instead of each taking all
+        cfg.threads = max(1, (os.cpu_count() or 1) // group.size)
+    path = train(cfg, resume=resume, on_epoch=report_epoch if group.main else None, group=group)
+    if group.main:
+        print(path, flush=True)
+    return path
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    from learner.train import describe, train
+    from learner.distributed import launch, under_launcher
+    from learner.train import describe
 
     cfg = config_from_args(args).validate()
-    print(f"maic train: {describe(cfg)} -> {cfg.out}", file=sys.stderr)
-
-    def report(row):
-        parts = [f"epoch {row['epoch']} (stage {row['stage']})", f"{row['images_per_s']:.0f} img/s"]
-        parts += [f"{k[5:]} {100 * v:.2f}%" for k, v in row.items() if k.startswith("test_")]
-        print("  " + ", ".join(parts), file=sys.stderr, flush=True)
-
-    path = train(cfg, resume=args.resume, on_epoch=report)
-    print(path)
+    if not under_launcher() or os.environ.get("RANK", "0") == "0":
+        procs = f", {cfg.nproc} processes" if cfg.nproc > 1 and not under_launcher() else ""
+        print(f"maic train: {describe(cfg)}{procs} -> {cfg.out}", file=sys.stderr)
+    if cfg.nproc > 1 and not under_launcher():
+        launch(cfg.nproc, train_process, cfg.to_dict(), args.resume)
+    else:
+        train_process(cfg.to_dict(), args.resume)
     return 0
 
 

@@ -56,6 +56,7 @@ class TrainConfig(DictConfig):
     eval_batch: int = field(default=2000, metadata={"help": "test images per evaluation batch", "group": "data", "min": 1})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0 = all cores)", "group": "training", "min": 0})
     device: str = field(default="cpu", metadata={"help": "torch device: cpu or cuda", "group": "training"})
+    nproc: int = field(default=1, metadata={"help": "data-parallel processes sharing each batch (torch.distributed: gloo on cpu, nccl on cuda; torchrun sets its own)", "group": "training", "min": 1})
     out: str = field(default="runs/latest", metadata={"help": "run folder: checkpoints, metrics, figures", "group": "training"})
     progress: bool = field(default=True, metadata={"help": "show progress bars", "group": "training"})
     tensorboard: bool = field(default=False, metadata={"help": "also write TensorBoard scalars into OUT/tensorboard/ (the tensorboard extra)", "group": "training"})

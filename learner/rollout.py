@@ -97,8 +97,12 @@ def rollout(
     generator: torch.Generator | None = None,
     communicate: bool = True,
     record_messages: bool = False,
+    noise: torch.Tensor | None = None,
 ) -> Rollout:
-    """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N)."""
+    """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N).
+
+    `actions` are the recorded moves (replay) or, for "uniform", moves drawn beforehand (else drawn
+    here); `noise` (T−1, B, R, N) uniforms make "sample" invert π's CDF (agents/step.choose)."""
     # long because: one time loop in the order agents/episode.py runs it in an agent process;
     # split into pieces, the order the equivalence tests rely on would no longer be visible at once
     if policy not in POLICIES:
@@ -115,7 +119,7 @@ def rollout(
 
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
-    if policy == "uniform":
+    if policy == "uniform" and actions is None:
         actions = uniform_actions(T, B, R, N, net.cfg.actions, generator, device)
     if known:
         if actions is None or actions.shape != (T - 1, B, R, N):
@@ -147,7 +151,8 @@ def rollout(
         if last:
             break
         if decide:
-            a, logp = agent_step.choose(out.logits, policy, generator, actions[t].reshape(rows) if known else None)
+            a, logp = agent_step.choose(out.logits, policy, generator, actions[t].reshape(rows) if known else None,
+                                        noise[t].reshape(rows) if noise is not None else None)
             log_prob = log_prob + logp
         else:
             a = actions[t].reshape(rows)

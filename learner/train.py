@@ -20,9 +20,10 @@ from agents.graph import BUILTINS, Graph, is_builtin, load_graph
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
 from learner.config import TrainConfig
+from learner.distributed import SINGLE, Group, from_environment
 from learner.evaluate import EVAL_POLICIES, evaluate
 from learner.loss import generalized_pg_loss, reward
-from learner.rollout import rollout
+from learner.rollout import rollout, uniform_actions
 from learner.schedule import epoch_batches, epoch_generator, stage_of
 from learner.tensorboard import Writer, open_writer
 
@@ -36,6 +37,7 @@ class Run:
     mix: torch.Tensor
     net: AgentNet
     mixes: dict[int, torch.Tensor] = field(default_factory=dict)  # N -> mix matrix, for --agents-min
+    group: Group = SINGLE  # the processes that share each batch (learner/distributed.py)
 
     def mix_for(self, agents: int) -> torch.Tensor:
         """The mix matrix of the run's graph on `agents` agents (built-in graphs only)."""
@@ -80,49 +82,71 @@ def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.O
 
 
 def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True, tb: Writer | None = None) -> dict[str, float]:
-    """One epoch of updates; `tb` (--tensorboard) also gets each update's loss, reward, accuracy and images/s."""
-    cfg, net = run.cfg, run.net
+    """One epoch of updates; `tb` (--tensorboard) also gets each update's loss, reward, accuracy and images/s.
+
+    With a group of P processes (--nproc), each runs its share of every batch's images with the
+    batch's random draws (made for the whole batch, then sliced) and the gradients are summed."""
+    # long because: the update and its bookkeeping in one place, as the README describes them
+    cfg, net, group = run.cfg, run.net, run.group
     stage = stage_of(cfg, epoch)
     gen = epoch_generator(cfg, epoch, cfg.device)  # actions, on the model's device
     wcfg = cfg.world_config()
     images, labels = run.train_set.images, run.train_set.labels
     _, _, H, W = images.shape
     net.train()
-    totals = {"loss": 0.0, "reward": 0.0, "correct": 0.0, "seen": 0}
+    trained = [p for p in net.parameters() if p.requires_grad]
+    totals = torch.zeros(4, dtype=torch.float64)  # loss·B, reward·n, correct·n, n (this process's share)
     start = time.perf_counter()
     if tb is not None:
         tb.restart_clock()
-    bar = tqdm(total=len(labels), desc=f"epoch {epoch + 1}/{cfg.epochs} stage {stage}", unit="img", disable=not progress, leave=False)
+    bar = tqdm(total=len(labels), desc=f"epoch {epoch + 1}/{cfg.epochs} stage {stage}", unit="img",
+               disable=not (progress and group.main), leave=False)
     for batch in epoch_batches(cfg, epoch, len(labels), H, W):
-        idx, B = batch.image_ids, len(batch.image_ids)
-        imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
-        # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
-        out = rollout(net, imgs, batch.poses0.to(cfg.device), run.mix_for(batch.agents),
-                      wcfg if batch.horizon == wcfg.horizon else replace(wcfg, horizon=batch.horizon), batch.policy,
-                      generator=gen, communicate=cfg.communicate)
-        r = reward(out.q_bar, labs, cfg.reward)
-        loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
+        B, (_, R, N, _) = len(batch.image_ids), batch.poses0.shape
+        T = batch.horizon
+        mine = group.share(B)
+        idx = batch.image_ids[mine]
+        n = len(idx)
+        # the batch's draws, whole, in the order the rollout itself would make them
+        acts = uniform_actions(T, B, R, N, net.cfg.actions, gen, cfg.device)[:, mine] if batch.policy == "uniform" else None
+        noise = torch.rand((max(T - 1, 0), B, R, N), generator=gen, device=cfg.device)[:, mine] if batch.policy == "sample" else None
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        if n:
+            imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
+            # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
+            out = rollout(net, imgs, batch.poses0[mine].to(cfg.device), run.mix_for(N),
+                          wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), batch.policy,
+                          actions=acts, generator=gen, communicate=cfg.communicate, noise=noise)
+            r = reward(out.q_bar, labs, cfg.reward)
+            loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
+            if group.size > 1:
+                loss = loss * (n / B)  # the processes' losses sum to the batch's
+            loss.backward()
+            part = torch.tensor([loss.item() * B, r.detach().mean().item() * n,
+                                 (out.q_bar.detach().argmax(-1) == labs[:, None]).float().mean().item() * n, n],
+                                dtype=torch.float64)
+        else:  # fewer images than processes: this one adds nothing to the sum
+            part = torch.zeros(4, dtype=torch.float64)
+        group.sum_gradients(trained)
         opt.step()
-        totals["loss"] += loss.item() * B
-        totals["reward"] += r.detach().mean().item() * B
-        totals["correct"] += (out.q_bar.detach().argmax(-1) == labs[:, None]).float().mean().item() * B
-        totals["seen"] += B
-        if tb is not None and tb.on:  # off (the default): nothing above changes
-            tb.update(B, loss=loss.item(), reward=r.detach().mean().item(),
-                      accuracy=(out.q_bar.detach().argmax(-1) == labs[:, None]).float().mean().item())
+        totals += part
+        if tb is not None and (tb.on or cfg.tensorboard):  # off (the default): nothing above changes
+            part = group.sum_(part.clone())
+            if group.main:
+                tb.update(B, loss=part[0].item() / B, reward=part[1].item() / B, accuracy=part[2].item() / B)
         bar.update(B)
-        bar.set_postfix(img_s=f"{totals['seen'] / (time.perf_counter() - start):.0f}", loss=f"{totals['loss'] / totals['seen']:.3f}")
+        bar.set_postfix(img_s=f"{bar.n / (time.perf_counter() - start):.0f}",
+                        loss=f"{totals[0].item() / max(totals[3].item(), 1):.3f}")
     bar.close()
     seconds = time.perf_counter() - start
-    seen = max(totals["seen"], 1)
+    totals = group.sum_(totals)
+    seen = max(totals[3].item(), 1)
     return {
-        "train_loss": totals["loss"] / seen,
-        "train_reward": totals["reward"] / seen,
-        "train_accuracy": totals["correct"] / seen,
+        "train_loss": totals[0].item() / seen,
+        "train_reward": totals[1].item() / seen,
+        "train_accuracy": totals[2].item() / seen,
         "train_seconds": seconds,
-        "images_per_s": totals["seen"] / seconds if seconds > 0 else 0.0,
+        "images_per_s": totals[3].item() / seconds if seconds > 0 else 0.0,
     }
 
 
@@ -143,9 +167,15 @@ def train(
     run: Run | None = None,
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
     plot: bool = True,
+    group: Group | None = None,
 ) -> Path:
     """Train per `cfg` into cfg.out; returns the final checkpoint's path. `plot` redraws
-    accuracy.png every epoch (off for many tiny runs, where drawing costs more than training)."""
+    accuracy.png every epoch (off for many tiny runs, where drawing costs more than training).
+    `group`: the data-parallel processes (default: torchrun's, if any, else this one alone); only
+    its rank 0 evaluates and writes metrics, checkpoints and figures, and calls `on_epoch`."""
+    # long because: resume, the stage switch and the per-epoch bookkeeping read best in one loop
+    group = group or from_environment(cfg.device) or SINGLE
+    main = group.main
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last.pt"
@@ -158,29 +188,33 @@ def train(
         # the run's identity comes from the checkpoint; only the epoch counts may grow
         saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
         saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
-        saved.tensorboard = cfg.tensorboard
+        saved.tensorboard, saved.nproc = cfg.tensorboard, cfg.nproc
         cfg = saved
         start_epoch = int(state["epoch"])
-    elif log.exists():
+    elif log.exists() and main:
         log.unlink()
     if run is None:
         run = prepare(cfg)
     else:
         run.cfg = cfg
+    run.group = group
     opt = make_optimizer(run.net, stage_of(cfg, start_epoch), cfg)
     if state is not None:  # the optimizer state only fits the stage it was saved in
-        checkpoint.restore(state, run.net, opt if state["stage"] == stage_of(cfg, start_epoch) else None, log)
+        checkpoint.restore(state, run.net, opt if state["stage"] == stage_of(cfg, start_epoch) else None,
+                           log if main else None)
     path = last
-    tb = open_writer(cfg.tensorboard, out)
+    tb = open_writer(cfg.tensorboard and main, out)
     tb.step = start_epoch * -(-len(run.train_set) // cfg.batch_size)  # updates before this epoch (resume)
     for epoch in range(start_epoch, cfg.epochs):
         stage = stage_of(cfg, epoch)
         if epoch > start_epoch and stage != stage_of(cfg, epoch - 1):
             opt = make_optimizer(run.net, stage, cfg)
-        row: dict[str, Any] = {"epoch": epoch + 1, "stage": stage}
+        row: dict[str, Any] = {"epoch": epoch + 1, "stage": stage, "processes": group.size}
         row.update(train_epoch(run, opt, epoch, cfg.progress, tb))
+        if not main:
+            continue
         row.update(evaluate_all(run))
-        tb.scalars("epoch", {k: v for k, v in row.items() if k not in ("epoch", "stage")}, epoch + 1)
+        tb.scalars("epoch", {k: v for k, v in row.items() if k not in ("epoch", "stage", "processes")}, epoch + 1)
         tb.flush()
         metrics.append(log, row)
         payload = checkpoint.payload(cfg, run.net, opt, epoch + 1, row, stage=stage, version=epoch + 1)
@@ -191,6 +225,7 @@ def train(
         if on_epoch:
             on_epoch(row)
     tb.close()
+    group.barrier()  # the others wait for rank 0's last evaluation and checkpoint
     return path
 
 

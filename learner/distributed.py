@@ -1,0 +1,119 @@
+"""Data-parallel training on torch.distributed: P processes share every batch's images.
+
+The model is tiny and a batch is many small ops, so one process with two threads leaves most of a
+CPU idle between kernels; P processes with one thread each keep P cores busy. Every process runs
+the same schedule (learner/schedule.py: the same image ids, initial poses and random-walk moves,
+drawn for the whole batch and then sliced), takes its contiguous share of the batch's images,
+computes its part of the loss scaled by its share, and the gradients are summed with one
+all-reduce: the sum is the whole batch's gradient, so every process applies the same Adam step
+and the weights stay identical everywhere (up to float rounding: the sum is taken in another
+order). Only rank 0 evaluates, writes metrics, checkpoints and figures.
+
+Launch: `maic train --nproc P` spawns the P processes itself (gloo on the CPU, nccl on CUDA, a
+free loopback port); under `torchrun --nproc-per-node P -m deploy.cli train ...` (or several
+hosts) the process group comes from torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR, ...).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class Group:
+    """This process's place among the P that share a batch; Group() is a single process."""
+
+    rank: int = 0
+    size: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def share(self, n: int) -> slice:
+        """This process's contiguous rows of n (the first n mod P processes get one more)."""
+        return slice(n * self.rank // self.size, n * (self.rank + 1) // self.size)
+
+    def sum_(self, t: torch.Tensor) -> torch.Tensor:
+        """Sum `t` over the processes, in place (a no-op for one process)."""
+        if self.size > 1:
+            dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        return t
+
+    def sum_gradients(self, params: list[torch.nn.Parameter]) -> None:
+        """Sum every gradient over the processes in one all-reduce (a dozen tensors would cost a dozen
+        latencies). A parameter without a gradient anywhere keeps none (Adam then skips it, as one
+        process would); one with a gradient somewhere gets the sum, zeros counted for the others."""
+        if self.size == 1:
+            return
+        parts = [p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel(), device=p.device, dtype=p.dtype)
+                 for p in params]
+        has = torch.tensor([p.grad is not None for p in params], dtype=parts[0].dtype, device=parts[0].device)
+        flat = self.sum_(torch.cat(parts + [has]))
+        offset = 0
+        for p, seen in zip(params, flat[-len(params):].tolist()):
+            g = flat[offset:offset + p.numel()].view_as(p)
+            offset += p.numel()
+            p.grad = g.clone() if seen else None
+
+    def barrier(self) -> None:
+        if self.size > 1:
+            dist.barrier()
+
+
+SINGLE = Group()
+
+
+def backend(device: str) -> str:
+    return "nccl" if device.startswith("cuda") else "gloo"
+
+
+def under_launcher() -> bool:
+    """True in a process that torchrun (or `launch`) started as one of several."""
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+
+
+def from_environment(device: str) -> Group | None:
+    """The group torchrun (or `launch`) described in the environment, joined; None when there is none."""
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    if size <= 1:
+        return None
+    if not dist.is_initialized():
+        dist.init_process_group(backend(device))
+    return Group(dist.get_rank(), dist.get_world_size())
+
+
+def device_of(group: Group, device: str) -> str:
+    """Under nccl each process takes its own GPU (LOCAL_RANK); on the CPU the device is unchanged."""
+    if device == "cuda" and group.size > 1:
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', group.rank)) % max(torch.cuda.device_count(), 1)}"
+    return device
+
+
+def _worker(rank: int, size: int, port: int, fn: Callable[..., Any], args: tuple) -> None:
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(size), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    try:
+        fn(*args)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def launch(nproc: int, fn: Callable[..., Any], *args: Any) -> None:
+    """Run fn(*args) in `nproc` spawned processes that form one group (a loopback rendezvous).
+
+    fn must be importable (a module-level function); an exception in any process is raised here.
+    """
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.start_processes(_worker, args=(nproc, port, fn, args), nprocs=nproc, start_method="spawn", join=True)

@@ -1,0 +1,74 @@
+"""Data-parallel training (learner/distributed.py): P processes give the updates of one.
+
+Each case runs the real command (`maic train --nproc 2`, spawned processes over gloo) against one
+process on the same data and seed, with a last batch of one image (so one process has an empty
+share), through both stages, and a resume in the middle.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from learner.distributed import Group
+
+ARGS = ["--train-subset", "129", "--test-subset", "200", "--batch-size", "64", "--rollouts", "3",
+        "--horizon", "5", "--epochs-policy", "1", "--no-progress", "--threads", "1"]
+
+
+def maic_train(out, *extra, data):
+    cmd = [sys.executable, "-m", "deploy.cli", "train", *ARGS, "--data-dir", str(data), "--out", str(out), *extra]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
+
+
+def weights(path):
+    return torch.load(path, weights_only=False)["model"]
+
+
+def rows(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_shares_cover_a_batch_once():
+    for n in (0, 1, 5, 64):
+        for size in (1, 2, 3):
+            got = [i for r in range(size) for i in range(n)[Group(r, size).share(n)]]
+            assert got == list(range(n))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, mnist_dir):
+    base = tmp_path_factory.mktemp("dp")
+    maic_train(base / "one", "--epochs-walk", "2", data=mnist_dir)
+    two = maic_train(base / "two", "--epochs-walk", "2", "--nproc", "2", data=mnist_dir)
+    maic_train(base / "resumed", "--epochs-walk", "1", "--epochs-policy", "0", "--nproc", "2", data=mnist_dir)
+    maic_train(base / "resumed", "--epochs-walk", "2", "--nproc", "2", "--resume", data=mnist_dir)
+    return base, two
+
+
+@pytest.mark.parametrize("name", ["two", "resumed"])
+def test_two_processes_make_the_updates_of_one(runs, name):
+    base, _ = runs
+    want, got = weights(base / "one" / "last.pt"), weights(base / name / "last.pt")
+    worst = max((want[k] - got[k]).abs().max().item() for k in want)
+    assert worst < 1e-4, worst  # float rounding only: the gradient sum is taken in another order
+    assert any((want[k] - weights(base / "one" / "epoch001.pt")[k]).abs().max() > 1e-3 for k in want)  # it trained
+    a, b = rows(base / "one" / "metrics.jsonl"), rows(base / name / "metrics.jsonl")
+    assert [r["epoch"] for r in b] == [1, 2, 3]  # one row per epoch: written by rank 0 only
+    assert [r["processes"] for r in a] == [1, 1, 1] and [r["processes"] for r in b] == [2, 2, 2]
+    for x, y in zip(a, b):
+        assert x["stage"] == y["stage"]
+        assert abs(x["train_loss"] - y["train_loss"]) < 1e-4
+        assert abs(x["train_accuracy"] - y["train_accuracy"]) < 1e-6
+
+
+def test_rank_zero_alone_reports_and_writes(runs):
+    base, two = runs
+    assert two.stdout.strip().splitlines() == [str(base / "two" / "last.pt")]  # one path, not one per process
+    assert two.stderr.count("epoch 3 (stage 2)") == 1
+    assert sorted(p.name for p in (base / "two").glob("*.pt")) == ["epoch001.pt", "epoch002.pt", "epoch003.pt", "last.pt"]
