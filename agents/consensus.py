@@ -188,6 +188,7 @@ class RatioConsensusNode:
         self._spread = math.inf
         self._complete = True  # nothing is in flight at round 0
         self._told_to_stop: float | None = None  # spread reported by a stopped in-neighbour
+        self._told_bounds: tuple[torch.Tensor, torch.Tensor] | None = None  # and its final max, min
         self._inbox: dict[int, dict[int, dict]] = {}
         if self.robust:
             self._sigma_y = torch.zeros(value.shape, dtype=SIGMA_DTYPE, device=value.device)
@@ -224,6 +225,11 @@ class RatioConsensusNode:
     def spread(self) -> float:
         """The spread this node saw at its last check (inf before the first)."""
         return self._spread
+
+    @property
+    def told(self) -> bool:
+        """A stopped in-neighbour's final payload came: the next advance() stops (no need to wait for more)."""
+        return self._told_to_stop is not None
 
     def _prepare(self) -> None:
         """Compute this round's shares (and, robust, add them to the running totals) once per round."""
@@ -272,6 +278,7 @@ class RatioConsensusNode:
         if payload.get("done", False):
             if payload.get("converged", False) and self._told_to_stop is None:
                 self._told_to_stop = float(payload.get("spread", math.inf))
+                self._told_bounds = (payload["max"].to(self._M.dtype), payload["min"].to(self._m.dtype))
             return
         k = int(payload["round"])
         if k < self._rounds:
@@ -331,6 +338,7 @@ class RatioConsensusNode:
         self._complete = complete
         if self._told_to_stop is not None and not self._converged:
             self._done, self._converged, self._spread = True, True, self._told_to_stop
+            self._M, self._m = self._told_bounds  # the stopped node's max/min: every node ends with its class
         if not self._done:
             self._prepare()
         return self._done

@@ -7,28 +7,32 @@ Per episode batch (docs/WIRE.md has the protocol and every payload):
      step-t message and collecting the in-neighbours' (timeout: an error naming the missing agent);
   3. ratio consensus on q_i over the directed graph (agents/consensus.py's RatioConsensusNode),
      with the tolerance and round cap the batch names: one payload per round carries the whole
-     batch; every round waits for every in-neighbour;
-     the class of each episode is argmax of (max + min)/2 of the max/min consensus, which every
-     agent holds bit for bit when the stopping rule fires, so they all end with the same class;
+     batch; every round waits for every in-neighbour (over lossy links, at most --msg-wait:
+     agents/agreement.py); the class of each episode is argmax of (max + min)/2 of the max/min
+     consensus, which every agent holds bit for bit when the stopping rule fires;
   4. publish the classes to the world and, when training, the trajectory to the learner.
 Weights change only between batches: the batch names the version, the agent switches before it.
 A batch the world aborts is dropped; a timeout or a batch that does not fit is reported to the
-world in the result's `error`. Nothing that arrives on the bus can crash the process.
+world in the result's `error`. Nothing that arrives on the bus can crash the process, and a
+payload is checked whole on arrival (agents/payloads.py), so a malformed one, or one of an older
+batch, step or round than the one running, is dropped and counted before it can displace anything.
 """
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 
+from agents.agreement import BatchError, Consensus, agree, lossy
 from agents.config import ModelConfig
-from agents.consensus import RatioConsensusNode, smallest_window
+from agents.consensus import smallest_window
 from agents.episode import run_episodes
 from agents.graph import Graph
 from agents.net import AgentNet
+from agents.payloads import WeightsCheck, check_episodes
 from agents.swarm_config import SwarmConfig
 from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
@@ -42,24 +46,14 @@ class Aborted(Exception):
     """The world aborted the batch (an agent died, another agent timed out, ...)."""
 
 
-class BatchError(Exception):
-    """This agent cannot finish the batch: a timeout naming the missing agent, or a batch that does not fit."""
-
-
-@dataclass
-class Consensus:
-    classes: torch.Tensor  # (G,) long, identical at every agent when converged
-    value: torch.Tensor  # (G, M) this agent's ratio estimate of q̄
-    rounds: int
-    converged: bool
-    spread: float
+__all__ = ["AgentNode", "Aborted", "BatchError", "Consensus"]
 
 
 class AgentNode(BusNode):
     def __init__(self, index: int, graph: Graph, swarm: SwarmConfig, threads: int = 1):
         if not 0 <= index < graph.n:
             raise ValueError(f"agent id {index} is outside 0..{graph.n - 1} of graph {graph.source}")
-        super().__init__(swarm.run, swarm.bus(), "agent", index, owner=f"agent {index}")
+        super().__init__(swarm.run, swarm.bus(), "agent", index, owner=f"agent {index}", faults=swarm.fault_spec())
         self.i = index
         self.graph = graph
         self.n = graph.n
@@ -74,6 +68,16 @@ class AgentNode(BusNode):
         self.batches = 0
         self._expect: tuple[int, int] | None = None  # (batch, rows) of the batch being run
         self._max_rounds = swarm.max_rounds  # the running batch's round cap (its `episodes` payload says)
+        self._lock = threading.Lock()
+        self._high = -1  # the highest batch id taken into the mailbox: anything not above it is old (or replayed)
+        self._newest_weights = -1
+        self._check_weights = WeightsCheck()
+        self.consumed = -1  # the last step of the running batch whose messages were taken
+        self.round_at: tuple[int, int] | None = None  # (batch, round) of the consensus round being run
+        self.agreed = -1  # the last batch whose consensus ended here
+        self.heard: dict[int, float] = {}  # when each in-neighbour was last heard from in this batch
+        self.lost = {"msg": 0, "consensus": 0}  # in-neighbours' payloads given up on after --msg-wait
+        self._last_msg: dict[int, torch.Tensor] = {}
 
     # ------------------------------------------------------------------------------- the bus
 
@@ -84,13 +88,25 @@ class AgentNode(BusNode):
         for j in self.ins:
             subs += [Sub(keys.agent_msg(run, j), "msg", self._on_msg, j),
                      Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)]
+        if lossy(self):  # a stopped node lingers until it sees its out-neighbours stopped too (agents/agreement.py)
+            subs += [Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)
+                     for j in self.graph.out_neighbours(index) if j not in self.ins]
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
                    "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i))}, subs, session=session)
 
     def _on_episodes(self, msg: dict) -> None:
-        if self._expect is not None and msg["batch"] < self._expect[0]:
-            self._expect = None  # batch ids went back: the world restarted
-        self.box.put(("episodes",), msg)
+        check_episodes(msg, self.n, self.net.cfg if self.net is not None else None)
+        with self._lock:
+            if msg["batch"] <= self._high:
+                raise wire.WireError(f"batch {msg['batch']} is not newer than batch {self._high} (a replay?)")
+            self._high = msg["batch"]
+            self.box.put(("episodes",), msg)
+
+    def on_alive(self, who: tuple[str, int], alive: bool) -> None:
+        if who == ("world", 0) and not alive:  # a restarted world counts its batches from 0 again
+            with self._lock:
+                self._high, self._expect, self.agreed, self.round_at = -1, None, -1, None
+        super().on_alive(who, alive)
 
     def _on_control(self, msg: dict) -> None:
         if msg["command"] == "stop":
@@ -100,20 +116,25 @@ class AgentNode(BusNode):
 
     def _on_weights(self, msg: dict) -> None:
         v = msg["version"]
+        self._check_weights(msg)
+        with self._lock:
+            if v < self._newest_weights - 2:
+                raise wire.WireError(f"weights version {v}: older than the 3 newest (up to {self._newest_weights})")
+            self._newest_weights = max(self._newest_weights, v)
         self.box.put(("weights", v), msg)
         old = sorted(k[1] for k in self.box.keys() if k[0] == "weights")[:-3]  # keep the 3 newest
         self.box.discard(lambda k: k[0] == "weights" and k[1] in old)
 
     def _fits(self, batch: int, t: torch.Tensor, width: int | None, what: str) -> bool:
-        """Check a per-batch tensor as far as this agent can tell now; False: a stale batch, ignore it.
+        """Check a per-batch tensor as far as this agent can tell now (WireError if it does not fit).
 
         Its width is the network's (message size or classes) once weights are loaded; its rows are
         known for the batch being run. Payloads of later batches are kept until that batch starts,
-        when `_run_batch` filters them again; payloads of earlier batches (an aborted one) are ignored.
+        when `_run_batch` filters them again; payloads of earlier batches (an aborted one) are dropped.
         """
         expect = self._expect
         if expect is not None and batch < expect[0]:
-            return False
+            raise wire.WireError(f"{what}: batch {batch}, older than batch {expect[0]} being run")
         if width is not None and t.shape[1] != width:
             raise wire.WireError(f"{what}: {t.shape[1]} columns, the network's is {width}")
         if expect is not None and batch == expect[0] and t.shape[0] != expect[1]:
@@ -126,8 +147,13 @@ class AgentNode(BusNode):
         if not 0 <= msg["step"] < MAX_STEPS:
             raise wire.WireError(f"step {msg['step']} out of range")
         width = self.net.cfg.message if self.net is not None else None
-        if self._fits(msg["batch"], msg["message"], width, f"message of agent {msg['sender']}"):
-            self.box.append(("msg", msg["batch"], msg["step"], msg["sender"]), msg["message"])
+        b, t, j = msg["batch"], msg["step"], msg["sender"]
+        if self._fits(b, msg["message"], width, f"message of agent {j}"):
+            if self._expect is not None and b == self._expect[0]:
+                if t <= self.consumed:
+                    raise wire.WireError(f"message of agent {j}: batch {b} step {t} was already taken (a duplicate?)")
+                self.heard[j] = time.monotonic()
+            self.box.append(("msg", b, t, j), msg["message"])
 
     def _on_consensus(self, msg: dict) -> None:
         if not 0 <= msg["round"] <= self._max_rounds + 1:
@@ -139,7 +165,18 @@ class AgentNode(BusNode):
         if all(self._fits(msg["batch"], msg[f], width, what) for f in ("sigma_y", "max", "min")):
             if not bool(torch.isfinite(msg["sigma_z"]).all()):
                 raise wire.WireError(f"{what}: non-finite sigma_z")
-            self.box.append(("cons", msg["batch"], msg["sender"], msg["round"]), msg)
+            b, j, at = msg["batch"], msg["sender"], self.round_at
+            if b <= self.agreed:
+                raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
+            if at is not None and b == at[0] and msg["round"] < at[1] and not msg["done"]:
+                raise wire.WireError(f"{what}: round {msg['round']}, older than round {at[1]} being run")
+            if msg["done"]:  # a stopped node's final payload, republished while its out-neighbours may run
+                self.box.put(("seen-done", b, j), True)
+                if j in self.ins:
+                    self.box.append(("done", b, j), msg)
+            elif j in self.ins:  # (an out-neighbour's running rounds are not for this node: only its `done` is)
+                self.heard[j] = time.monotonic()
+                self.box.append(("cons", b, j, msg["round"]), msg)
 
     def _query_weights(self) -> None:
         self.ask(keys.weights(self.run), "weights", self._on_weights, self.swarm.weights_timeout)
@@ -160,6 +197,9 @@ class AgentNode(BusNode):
                     self._run_batch(ep)
         except Stop as stop:
             log.info("agent %d: stop (%s) after %d batches", self.i, stop, self.batches)
+            if self.swarm.msg_wait > 0:
+                log.info("agent %d: lost after --msg-wait %g s: %d step messages (replaced by %s), %d consensus payloads",
+                         self.i, self.swarm.msg_wait, self.lost["msg"], self.swarm.msg_substitute, self.lost["consensus"])
             return 0
         finally:
             self.close()
@@ -184,10 +224,15 @@ class AgentNode(BusNode):
 
     def _run_batch(self, ep: dict) -> None:
         b = ep["batch"]
-        self.box.discard(lambda k: k[0] in ("msg", "cons", "abort") and k[1] != b)
+        for key, value in self.box.take(lambda k: k[0] in ("msg", "cons", "abort", "done", "seen-done") and k[1] != b):
+            if key[0] in ("msg", "cons"):  # candidates of a batch this agent will not run (aborted, or never sent)
+                for _ in value:
+                    self.drops.drop({"msg": "msg", "cons": "consensus"}[key[0]], f"batch {key[1]}: not run here")
+        self.consumed, self._last_msg = -1, {}
+        self.heard = {j: time.monotonic() for j in self.ins}
         try:
             self._switch_weights(ep["version"], b)
-            self._check_episodes(ep)
+            check_episodes(ep, self.n, self.net.cfg)
             self._wait_receivers(ep)
             rows = ep["poses0"].shape[0] * ep["poses0"].shape[1]
             self._expect, self._max_rounds = (b, rows), ep["max_rounds"]
@@ -196,7 +241,7 @@ class AgentNode(BusNode):
                                 lambda t, m: self.publish("msg", batch=b, step=t, message=m),
                                 lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train")
             t1 = time.perf_counter()
-            cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"])
+            cons = agree(self, b, traj.q, ep["tol"], ep["max_rounds"])
             t2 = time.perf_counter()
         except Aborted as exc:
             log.info("agent %d: batch %d aborted: %s", self.i, b, exc)
@@ -262,21 +307,6 @@ class AgentNode(BusNode):
         self.net, self.version = net, msg["version"]
         (log.info if first else log.debug)("agent %d: weights version %d", self.i, self.version)
 
-    def _check_episodes(self, ep: dict) -> None:
-        cfg = self.net.cfg
-        images, poses0, ids = ep["images"], ep["poses0"], ep["image_ids"]
-        B = images.shape[0]
-        if tuple(images.shape[1:]) != (cfg.channels, cfg.image_height, cfg.image_width):
-            raise BatchError(f"images of shape {tuple(images.shape[1:])}, the network takes "
-                             f"{(cfg.channels, cfg.image_height, cfg.image_width)}")
-        if poses0.shape[0] != B or poses0.shape[2] != self.n or poses0.shape[3] != 2 or tuple(ids.shape) != (B,):
-            raise BatchError(f"poses0 {tuple(poses0.shape)} / image_ids {tuple(ids.shape)} do not fit {B} images of {self.n} agents")
-        if ep["window"] != cfg.window or ep["horizon"] < 1:
-            raise BatchError(f"window {ep['window']} (the network's is {cfg.window}), horizon {ep['horizon']}")
-        H, W, f = cfg.image_height, cfg.image_width, cfg.window
-        if bool((poses0 < 0).any()) or bool((poses0[..., 0] > H - f).any()) or bool((poses0[..., 1] > W - f).any()):
-            raise BatchError("initial poses outside the image")
-
     def _inbox(self, b: int, t: int, rows: int, n_m: int) -> torch.Tensor:
         """The in-neighbours' step-t messages stacked in in_neighbours order: (G, K, n_m)."""
         want = [("msg", b, t, j) for j in self.ins]
@@ -305,44 +335,32 @@ class AgentNode(BusNode):
             return (f"agent {self.i}: batch {b} step {t}: no message from agent {', '.join(map(str, gone))} "
                     f"within {self.swarm.step_timeout:g} s (key {keys.agent_msg(self.run, gone[0])})")
 
-        return torch.stack(self.wait(self._in_batch(b, ready), self.swarm.step_timeout, missing, BatchError), dim=1)
+        if self.swarm.msg_wait > 0:
+            got = self._lossy_inbox(b, t, want, ready, (rows, n_m))
+        else:
+            got = self.wait(self._in_batch(b, ready), self.swarm.step_timeout, missing, BatchError)
+        self.consumed = t
+        return torch.stack(got, dim=1)
 
-    # ------------------------------------------------------------------------- consensus
-
-    def agree(self, b: int, q: torch.Tensor, tol: float, max_rounds: int) -> Consensus:
-        """Ratio consensus on q (G, M) with the in-neighbours; every round waits for all of them."""
-        node = RatioConsensusNode(self.i, q.double(), self.out_degree, self.ins, tol=tol, window=self.window,
-                                  max_rounds=max_rounds, robust=self.swarm.robust, n=self.n)
-        shape = tuple(q.shape)
-        while not node.done:
-            p = node.outgoing()
-            self.publish("consensus", batch=b, round=p["round"], sigma_y=p["sigma_y"], sigma_z=p["sigma_z"],
-                         max=p["max"], min=p["min"], complete=p["complete"], done=p["done"],
-                         converged=p["converged"], spread=p["spread"])
-            self._collect_round(node, b, shape)
-            node.advance()
-        final = node.outgoing()
-        mid = (final["max"] + final["min"]) / 2
-        return Consensus(mid.argmax(dim=-1), node.value, node.rounds, node.converged, float(node.spread))
-
-    def _collect_round(self, node: RatioConsensusNode, b: int, shape: tuple[int, ...]) -> None:
-        k = node.rounds
-
-        def ready(items):
-            for j in node.missing():
-                for p in items.pop(("cons", b, j, k), ()):
-                    if tuple(p["sigma_y"].shape) != shape:  # values and the other shapes were checked on arrival
-                        self.drops.drop("consensus", f"agent {j} batch {b} round {k}: shapes or values do not fit {shape}")
-                        continue
-                    node.receive(j, {f: p[f].double() if isinstance(p[f], torch.Tensor) else p[f] for f in
-                                     ("round", "sigma_y", "sigma_z", "max", "min", "complete", "done", "converged", "spread")})
-                    break
-            return True if not node.missing() else None
-
-        def missing() -> str:
-            gone = node.missing()
-            return (f"agent {self.i}: batch {b} consensus round {k}: nothing from agent "
-                    f"{', '.join(map(str, gone))} within {self.swarm.step_timeout:g} s "
-                    f"(key {keys.agent_consensus(self.run, gone[0])})")
-
-        self.wait(self._in_batch(b, ready), self.swarm.step_timeout, missing, BatchError)
+    def _lossy_inbox(self, b: int, t: int, want: list, ready, shape: tuple[int, int]) -> list[torch.Tensor]:
+        """--msg-wait: what came within it; a message still missing is lost and replaced (--msg-substitute);
+        an in-neighbour not heard from at all for --step-timeout is dead (BatchError)."""
+        got = self.wait(self._in_batch(b, ready), self.swarm.msg_wait)
+        if got is None:
+            have = {k: self.box.pop(k) for k in want}  # under the wait's checks: only messages that fit are left
+            dead = [k[3] for k, m in have.items() if m is None and time.monotonic() - self.heard.get(k[3], 0.0) > self.swarm.step_timeout]
+            if dead:
+                raise BatchError(f"agent {self.i}: batch {b} step {t}: nothing from agent {', '.join(map(str, dead))} "
+                                 f"for {self.swarm.step_timeout:g} s (key {keys.agent_msg(self.run, dead[0])})")
+            got = []
+            for k, m in have.items():
+                if isinstance(m, list):  # candidates that arrived after the wait's last look
+                    m = next((x for x in m if tuple(x.shape) == shape), None)
+                if m is None:
+                    self.lost["msg"] += 1
+                    last = self._last_msg.get(k[3]) if self.swarm.msg_substitute == "last" else None
+                    m = last if last is not None else torch.zeros(shape)
+                got.append(m)
+        for k, m in zip(want, got):
+            self._last_msg[k[3]] = m
+        return got

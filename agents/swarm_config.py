@@ -12,7 +12,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from agents.config import DictConfig
-from bus import keys
+from bus import faults, keys
+from bus.faults import FaultSpec
 from bus.session import DEFAULT_HUB, BusConfig
 
 POLICIES = ("greedy", "sample", "uniform")  # learner/evaluate.py's EVAL_POLICIES
@@ -70,6 +71,12 @@ class SwarmConfig(DictConfig):
     checkpoint_every: int = _f(10, "learner updates between checkpoints", "swarm", min=1)
     robust: bool = _f(False, "loss-robust ratio consensus (running sums); off: every round waits for every payload", "faults")
     restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
+    faults: str = _f("", "lossy links: drop=P,dup=P,delay=Dms,seed=S applied per link to msg and consensus payloads "
+                         "(bus/faults.py; '' = none)", "faults")
+    msg_wait: float = _f(0.0, "seconds an agent waits for an in-neighbour's step message or consensus payload before "
+                              "treating it as lost (0 = never: wait up to --step-timeout)", "faults", min=0)
+    msg_substitute: str = _f("zeros", "what replaces a lost step message: zeros or the neighbour's last message", "faults",
+                             choices=("zeros", "last"))
 
     def bus(self, serve_hub: bool = False) -> BusConfig:
         return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config)
@@ -85,4 +92,17 @@ class SwarmConfig(DictConfig):
             raise ConfigError("--hub '': give a Zenoh endpoint such as tcp/127.0.0.1:7447")
         if self.zenoh_config and not Path(self.zenoh_config).expanduser().is_file():
             raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file; give a Zenoh JSON5 config file")
+        self.fault_spec()
+        if self.msg_wait >= self.step_timeout:
+            raise ConfigError(f"--msg-wait {self.msg_wait:g}: must be below --step-timeout {self.step_timeout:g}")
+        if self.fault_spec().drop > 0 and not (self.robust and self.msg_wait > 0):
+            raise ConfigError(f"--faults {self.faults}: dropping payloads needs --robust consensus and a --msg-wait "
+                              "(plain consensus waits for every payload)")
         return self
+
+    def fault_spec(self) -> FaultSpec:
+        """--faults parsed (ConfigError naming the flag when it does not)."""
+        try:
+            return faults.parse(self.faults)
+        except faults.FaultSpecError as exc:
+            raise ConfigError(f"--faults {self.faults}: {exc}") from None

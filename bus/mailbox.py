@@ -51,6 +51,14 @@ class Mailbox:
                 del self._items[k]
             return len(doomed)
 
+    def take(self, predicate: Callable[[Hashable], bool]) -> list[tuple[Hashable, Any]]:
+        """Remove and return every (key, value) whose key matches (so that the caller can count them)."""
+        with self._cond:
+            doomed = [(k, v) for k, v in self._items.items() if predicate(k)]
+            for k, _ in doomed:
+                del self._items[k]
+            return doomed
+
     def keys(self) -> list[Hashable]:
         with self._cond:
             return list(self._items)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Hashable, TypeVar
 
 from bus import keys, wire
+from bus.faults import FaultSpec, Injector
 from bus.mailbox import Mailbox
 from bus.session import BusConfig, close_session, open_session
 
@@ -50,7 +51,8 @@ class Sub:
 
 
 class BusNode:
-    def __init__(self, run: str, bus: BusConfig, role: str, index: int = 0, owner: str = ""):
+    def __init__(self, run: str, bus: BusConfig, role: str, index: int = 0, owner: str = "",
+                 faults: FaultSpec | None = None):
         self.run = keys.check_run(run)
         self.bus = bus
         self.role, self.index = role, index
@@ -60,6 +62,7 @@ class BusNode:
         self.pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
         self._token = None
+        self.injector = Injector(faults, index) if faults is not None and faults.active else None  # lossy links (--faults)
 
     # ------------------------------------------------------------------------------- opening
 
@@ -72,12 +75,22 @@ class BusNode:
         self.session = s = session if session is not None else open_session(self.bus)
         block = zenoh.CongestionControl.BLOCK
         self.pubs = {kind: s.declare_publisher(p.key, congestion_control=block, express=p.express) for kind, p in pubs.items()}
-        self._subs = [s.declare_subscriber(x.key, wire.listener(x.kind, self.run, self.drops, x.handler, x.sender)) for x in subs]
+        self._subs = [s.declare_subscriber(x.key, wire.listener(x.kind, self.run, self.drops, self._faulty(x), x.sender))
+                      for x in subs]
         self._subs += [s.declare_queryable(key, cb) for key, cb in (queryables or {}).items()]
         self._subs.append(s.liveliness().declare_subscriber(keys.alive_all(self.run), self._on_alive, history=alive_history))
         self._token = s.liveliness().declare_token(keys.alive(self.run, self.role, self.index))
 
+    def _faulty(self, sub: Sub) -> Callable[[dict], None]:
+        """The handler of `sub` behind the injected faults of its link (sender → this node), if any."""
+        if self.injector is None or callable(sub.sender):
+            return sub.handler
+        return self.injector.wrap(sub.kind, sub.sender, sub.handler, self.drops)
+
     def close(self) -> None:
+        if self.injector is not None:
+            self.injector.close()
+            log.info("%s: %s", self.drops.owner, self.injector.summary())
         if self.drops.total:
             log.warning("%s: %s", self.drops.owner, self.drops.summary())
         close_session(self.session)

@@ -25,6 +25,7 @@ import torch
 from agents.config import ModelConfig, WorldConfig
 from agents.graph import Graph
 from agents.net import AgentNet
+from agents.payloads import check_episodes, trajectory_fits
 from agents.swarm_config import SwarmConfig
 from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
@@ -67,6 +68,7 @@ class LearnerNode(BusNode):
         self._worst_gap = 0.0  # the largest |recorded − replayed log p| among them
         self._worst_q_gap = 0.0  # the largest |recorded − replayed q_i| among them
         self._weights_bytes = b""
+        self._floor = -1  # the last batch applied or skipped by this process: older payloads are replays
         self._status_bytes = b""
         self.tb = open_writer(train and cfg.tensorboard, self.out)  # --tensorboard: each update's row, as scalars
 
@@ -123,16 +125,30 @@ class LearnerNode(BusNode):
         if msg["command"] == "stop":
             self.box.put(("stop",), msg["reason"])
 
+    def _not_old(self, msg: dict, what: str) -> None:
+        """Batches this learner applied or skipped are over: a payload of one is a replay (dropped, counted).
+
+        The mark is this process's own (a `--resume`d learner may face a new world counting from 0) and
+        goes back to -1 when the world's liveliness token goes (a restarted world counts from 0 too)."""
+        if msg["batch"] <= self._floor:
+            raise wire.WireError(f"{what} of batch {msg['batch']}: batch {self._floor} is already applied here")
+
     def _on_episodes(self, msg: dict) -> None:
         if msg["mode"] == "train":
-            self.box.put(("ep", msg["batch"]), msg)
+            self._not_old(msg, "episodes")
+            check_episodes(msg, self.n, self.net.cfg)
+            if self.box.get(("ep", msg["batch"])) is not None:
+                raise wire.WireError(f"episodes of batch {msg['batch']} again")
+            self.box.put(("ep", msg["batch"]), msg, replace=False)
 
     def _on_trajectory(self, msg: dict) -> None:
         if not 0 <= msg["sender"] < self.n:
             raise wire.WireError(f"trajectory from agent {msg['sender']} of a {self.n}-agent swarm")
-        self.box.put(("traj", msg["batch"], msg["sender"]), msg)
+        self._not_old(msg, "trajectory")
+        self.box.append(("traj", msg["batch"], msg["sender"]), msg)  # candidates: the first that fits the batch is taken
 
     def _on_outcome(self, msg: dict) -> None:
+        self._not_old(msg, "outcome")
         if msg["ok"]:
             self.box.put(("ok", msg["batch"]), (msg, time.monotonic()))
         else:
@@ -140,6 +156,8 @@ class LearnerNode(BusNode):
             self.box.discard(lambda k: k[0] in ("ep", "traj") and k[1] == b)
 
     def on_alive(self, who: tuple[str, int], alive: bool) -> None:
+        if who == ("world", 0) and not alive:
+            self._floor = -1
         if who[0] != "agent" or alive or self.box.get(("stop",)):
             return
         # the world fails the running batch (its outcome says so) and this learner drops that batch's parts then
@@ -197,7 +215,7 @@ class LearnerNode(BusNode):
         def ready(items):
             done = sorted(k[1] for k in items if k[0] == "ok")
             for b in done:
-                if ("ep", b) in items and all(("traj", b, i) in items for i in range(self.n)):
+                if ("ep", b) in items and all(self._pick(items, b, i) for i in range(self.n)):
                     return b
                 if time.monotonic() - items[("ok", b)][1] > INCOMPLETE_GRACE:
                     return -1 - b  # give up on b
@@ -211,13 +229,29 @@ class LearnerNode(BusNode):
             return None
         return b
 
+    def _pick(self, items: dict, b: int, i: int) -> bool:
+        """Agent i's trajectory of batch b: the first candidate that fits the batch (the others are dropped)."""
+        parts = items.get(("traj", b, i))
+        if not isinstance(parts, list):
+            return parts is not None
+        ep = items[("ep", b)]
+        good = next((p for p in parts if not trajectory_fits(p, ep, self.net.cfg)), None)
+        for p in parts:
+            if p is not good:
+                self.drops.drop("trajectory", f"agent {i} batch {b}: {trajectory_fits(p, ep, self.net.cfg)}")
+        if good is None:
+            del items[("traj", b, i)]
+            return False
+        items[("traj", b, i)] = good
+        return True
+
     def _skip(self, b: int) -> None:
         missing = ["episodes"] if self.box.get(("ep", b)) is None else []
         missing += [f"agent {i}'s trajectory" for i in range(self.n) if self.box.get(("traj", b, i)) is None]
         note = f"batch {b} skipped: {', '.join(missing)} never arrived"
         log.warning("learner: %s", note)
         self.box.discard(lambda k: k[0] in ("ep", "traj", "ok") and k[1] == b)
-        self.last_batch = max(self.last_batch, b)
+        self.last_batch, self._floor = max(self.last_batch, b), max(self._floor, b)
         self._broadcast(note)
 
     def _update(self, b: int) -> None:
@@ -225,6 +259,7 @@ class LearnerNode(BusNode):
         parts = [self.box.pop(("traj", b, i)) for i in range(self.n)]
         outcome, _ = self.box.pop(("ok", b))
         self.box.discard(lambda k: k[0] in ("ep", "traj", "ok") and k[1] < b)
+        self._floor = max(self._floor, b)
         try:
             traj = replay.join(b, ep["image_ids"], ep["images"], outcome["labels"], ep["poses0"], parts,
                                [p["version"] for p in parts], ep["policy"])

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ import torch
 from agents.config import WorldConfig
 from agents.data import ImageSet
 from agents.swarm_config import SwarmConfig
-from bus import keys
+from bus import keys, wire
 from bus.node import BusNode, Pub, Sub
 from learner.config import TrainConfig
 from learner.schedule import epoch_batches
@@ -68,6 +69,8 @@ class WorldNode(BusNode):
         self.stats = Stats()
         self._deaths: dict[tuple[str, int], int] = {}
         self._stopping = False  # after stop, processes leaving is the plan, not news
+        self._running = -1  # the batch whose results are awaited: any other result is dropped
+        self._status_lock = threading.Lock()
 
     # ------------------------------------------------------------------------------- the bus
 
@@ -82,11 +85,20 @@ class WorldNode(BusNode):
         self.close()
 
     def _on_result(self, msg: dict) -> None:
-        if 0 <= msg["sender"] < self.n:
-            self.box.put(("result", msg["batch"], msg["sender"]), msg)
+        if not 0 <= msg["sender"] < self.n:
+            raise wire.WireError(f"result from agent {msg['sender']} of a {self.n}-agent swarm")
+        if msg["batch"] != self._running:  # a replay, or a result that came after its batch was given up
+            raise wire.WireError(f"result for batch {msg['batch']}, batch {self._running} is running")
+        self.box.put(("result", msg["batch"], msg["sender"]), msg)
 
     def _on_status(self, msg: dict) -> None:
-        self.box.put(("status",), msg)
+        """Keep the newest status: versions only rise, so an older one is a replay (dropped, counted)."""
+        with self._status_lock:
+            st = self.box.get(("status",))
+            if st is not None and (msg["version"], msg["batch"]) < (st["version"], st["batch"]):
+                raise wire.WireError(f"status of version {msg['version']} batch {msg['batch']}, older than "
+                                     f"version {st['version']} batch {st['batch']}")
+            self.box.put(("status",), msg)
 
     def _ask_status(self) -> None:
         self.ask(keys.status(self.run), "status", self._on_status, 1.0)
@@ -174,6 +186,7 @@ class WorldNode(BusNode):
     def _attempt(self, b: int, spec: BatchSpec) -> BatchResult | str:
         rows = spec.poses0.shape[0] * spec.poses0.shape[1]
         deaths = {m: self._deaths.get(m, 0) for m in self.members()}
+        self._running = b
         start = time.perf_counter()
         self.publish(
             "episodes", batch=b, epoch=spec.epoch, stage=spec.stage, mode=spec.mode, policy=spec.policy,
