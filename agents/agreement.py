@@ -77,12 +77,14 @@ def collect_round(agent: "AgentNode", node: RatioConsensusNode, b: int, shape: t
 
     def ready(items):
         for j in node.missing():
+            taken = False
             for p in items.pop(("cons", b, j, k), ()):
-                if tuple(p["sigma_y"].shape) != shape:  # values and the other shapes were checked on arrival
-                    agent.drops.drop("consensus", f"agent {j} batch {b} round {k}: shapes or values do not fit {shape}")
+                if taken or tuple(p["sigma_y"].shape) != shape:  # values and the other shapes were checked on arrival
+                    agent.drops.drop("consensus", f"agent {j} batch {b} round {k}: " +
+                                     ("a second payload" if taken else f"shapes do not fit {shape}"))
                     continue
                 node.receive(j, {f: p[f].double() if isinstance(p[f], torch.Tensor) else p[f] for f in FIELDS})
-                break
+                taken = True
         for j in agent.ins:  # a stopped in-neighbour's final payload, whatever its round
             for p in items.pop(("done", b, j), ()):
                 if tuple(p["sigma_y"].shape) == shape:

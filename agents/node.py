@@ -90,7 +90,7 @@ class AgentNode(BusNode):
                      Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)]
         if lossy(self):  # a stopped node lingers until it sees its out-neighbours stopped too (agents/agreement.py)
             subs += [Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)
-                     for j in self.graph.out_neighbours(index) if j not in self.ins]
+                     for j in self.graph.out_neighbours(i) if j not in self.ins]
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
                    "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i))}, subs, session=session)
 
@@ -153,7 +153,8 @@ class AgentNode(BusNode):
                 if t <= self.consumed:
                     raise wire.WireError(f"message of agent {j}: batch {b} step {t} was already taken (a duplicate?)")
                 self.heard[j] = time.monotonic()
-            self.box.append(("msg", b, t, j), msg["message"])
+            if self.box.append(("msg", b, t, j), msg["message"]):
+                raise wire.WireError(f"message of agent {j}: more than 16 candidates for batch {b} step {t}")
 
     def _on_consensus(self, msg: dict) -> None:
         if not 0 <= msg["round"] <= self._max_rounds + 1:
@@ -176,7 +177,8 @@ class AgentNode(BusNode):
                     self.box.append(("done", b, j), msg)
             elif j in self.ins:  # (an out-neighbour's running rounds are not for this node: only its `done` is)
                 self.heard[j] = time.monotonic()
-                self.box.append(("cons", b, j, msg["round"]), msg)
+                if self.box.append(("cons", b, j, msg["round"]), msg):
+                    raise wire.WireError(f"{what}: more than 16 candidates for batch {b} round {msg['round']}")
 
     def _query_weights(self) -> None:
         self.ask(keys.weights(self.run), "weights", self._on_weights, self.swarm.weights_timeout)
@@ -320,8 +322,8 @@ class AgentNode(BusNode):
                     good = next((m for m in items[k] if fits(m)), None)
                     for m in items[k]:
                         if m is not good:
-                            self.drops.drop("msg", f"agent {k[3]} batch {b} step {t}: shape {tuple(m.shape)}, "
-                                                   f"expected {(rows, n_m)}")
+                            self.drops.drop("msg", f"agent {k[3]} batch {b} step {t}: shape {tuple(m.shape)} "
+                                                   f"(expected {(rows, n_m)}) or a second candidate")
                     if good is None:
                         del items[k]
                     else:

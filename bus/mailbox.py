@@ -25,15 +25,18 @@ class Mailbox:
                 self._items[key] = value
             self._cond.notify_all()
 
-    def append(self, key: Hashable, value: Any, limit: int = 16) -> None:
+    def append(self, key: Hashable, value: Any, limit: int = 16) -> bool:
         """Add a candidate under `key` (a list): the reader takes the first that fits, so a malformed
-        payload that arrived first cannot shut out the genuine one. The newest `limit` are kept."""
+        payload that arrived first cannot shut out the genuine one. The newest `limit` are kept;
+        True when the oldest had to go (the caller counts it as dropped)."""
         with self._cond:
             box = self._items.setdefault(key, [])
             box.append(value)
-            if len(box) > limit:
+            evicted = len(box) > limit
+            if evicted:
                 del box[0]
             self._cond.notify_all()
+            return evicted
 
     def get(self, key: Hashable, default: Any = None) -> Any:
         with self._cond:

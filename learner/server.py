@@ -145,7 +145,8 @@ class LearnerNode(BusNode):
         if not 0 <= msg["sender"] < self.n:
             raise wire.WireError(f"trajectory from agent {msg['sender']} of a {self.n}-agent swarm")
         self._not_old(msg, "trajectory")
-        self.box.append(("traj", msg["batch"], msg["sender"]), msg)  # candidates: the first that fits the batch is taken
+        if self.box.append(("traj", msg["batch"], msg["sender"]), msg):  # candidates: the first that fits is taken
+            raise wire.WireError(f"more than 16 trajectories of agent {msg['sender']} for batch {msg['batch']}")
 
     def _on_outcome(self, msg: dict) -> None:
         self._not_old(msg, "outcome")

@@ -69,7 +69,7 @@ class WorldNode(BusNode):
         self.stats = Stats()
         self._deaths: dict[tuple[str, int], int] = {}
         self._stopping = False  # after stop, processes leaving is the plan, not news
-        self._running = -1  # the batch whose results are awaited: any other result is dropped
+        self._running = (-1, 0)  # (batch, rows) whose results are awaited: any other result is dropped
         self._status_lock = threading.Lock()
 
     # ------------------------------------------------------------------------------- the bus
@@ -87,9 +87,16 @@ class WorldNode(BusNode):
     def _on_result(self, msg: dict) -> None:
         if not 0 <= msg["sender"] < self.n:
             raise wire.WireError(f"result from agent {msg['sender']} of a {self.n}-agent swarm")
-        if msg["batch"] != self._running:  # a replay, or a result that came after its batch was given up
-            raise wire.WireError(f"result for batch {msg['batch']}, batch {self._running} is running")
-        self.box.put(("result", msg["batch"], msg["sender"]), msg)
+        b, rows = self._running
+        if msg["batch"] != b:  # a replay, or a result that came after its batch was given up
+            raise wire.WireError(f"result for batch {msg['batch']}, batch {b} is running")
+        c = msg["classes"]
+        if not msg["error"] and (tuple(c.shape) != (rows,) or (len(c) and not 0 <= int(c.min()) <= int(c.max()) < self.classes)):
+            raise wire.WireError(f"agent {msg['sender']} batch {b}: classes of shape {tuple(c.shape)} for {rows} episodes")
+        with self._status_lock:
+            if self.box.get(("result", b, msg["sender"])) is not None:
+                raise wire.WireError(f"a second result of agent {msg['sender']} for batch {b}")
+            self.box.put(("result", b, msg["sender"]), msg)
 
     def _on_status(self, msg: dict) -> None:
         """Keep the newest status: versions only rise, so an older one is a replay (dropped, counted)."""
@@ -186,7 +193,7 @@ class WorldNode(BusNode):
     def _attempt(self, b: int, spec: BatchSpec) -> BatchResult | str:
         rows = spec.poses0.shape[0] * spec.poses0.shape[1]
         deaths = {m: self._deaths.get(m, 0) for m in self.members()}
-        self._running = b
+        self._running = (b, rows)
         start = time.perf_counter()
         self.publish(
             "episodes", batch=b, epoch=spec.epoch, stage=spec.stage, mode=spec.mode, policy=spec.policy,

@@ -1,0 +1,154 @@
+"""Hostile input never costs a batch (issue 9, part 1).
+
+A plain Zenoh client records the genuine payloads of a running 5-agent evaluation on an irregular
+digraph (subscribing to maic/<run>/**) and keeps sending them back, verbatim and broken
+(truncated, wrong types, wrong sender, NaNs, tensors whose shapes disagree with each other, with
+a *newer* batch id so that only a whole-payload check can stop them), on every key it has seen.
+The evaluation must lose no batch, predict exactly what `maic eval` predicts, and every agent must
+count every hostile `episodes` payload it received as dropped.
+"""
+from __future__ import annotations
+
+import json
+import re
+import struct
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from test_swarm import alive, read_predictions, swarm, test_set, vectorized  # noqa: F401 (fixtures)
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "models" / "mnist-f4t7.pt"
+EDGES = [[0, 1], [1, 2], [2, 0], [2, 3], [3, 4], [4, 0], [1, 4], [3, 1]]  # strongly connected, in-degrees 1..2
+
+
+def _cut(t: dict, rows: int) -> dict:
+    """A tensor map with its first dimension cut to `rows` (bytes cut to match: it still decodes)."""
+    shape = list(t["shape"])
+    per = len(t["data"]) // max(1, shape[0]) if shape and shape[0] else 0
+    shape[0] = rows
+    return {**t, "shape": shape, "data": t["data"][: rows * per]}
+
+
+def _nan(t: dict) -> dict:
+    size = {"float32": 4, "float64": 8}[t["dtype"]]
+    code = "<f" if size == 4 else "<d"
+    return {**t, "data": struct.pack(code, float("nan")) * (len(t["data"]) // size)}
+
+
+def variants(raw: bytes, newest_batch: int):
+    """Broken variants of one genuine payload; the whole-payload ones carry a batch id above the running one."""
+    yield raw  # a replay: an old batch, step, round or version
+    yield raw[: max(1, len(raw) // 2)]  # truncated
+    body = msgpack.unpackb(raw, raw=False)
+    yield msgpack.packb({**body, "sender": body["sender"] + 1}, use_bin_type=True)  # wrong sender
+    if "batch" in body:
+        yield msgpack.packb({**body, "batch": "7"}, use_bin_type=True)  # wrong type
+    future = {"batch": newest_batch + 1} if "batch" in body else {}
+    floats = [k for k, v in body.items() if isinstance(v, dict) and v.get("dtype") in ("float32", "float64") and v["shape"]]
+    for k in floats[:2]:
+        yield msgpack.packb({**body, **future, k: _nan(body[k])}, use_bin_type=True)  # NaNs
+    if body["kind"] == "episodes":  # the issue's case: poses0 (48, ...) / image_ids (50,) with 50 images
+        B = body["images"]["shape"][0]
+        yield msgpack.packb({**body, **future, "poses0": _cut(body["poses0"], B - 2)}, use_bin_type=True)
+        yield msgpack.packb({**body, **future, "image_ids": _cut(body["image_ids"], B - 1)}, use_bin_type=True)
+        yield msgpack.packb({**body, **future, "window": 29}, use_bin_type=True)
+    if body["kind"] in ("msg", "consensus"):
+        k = "message" if body["kind"] == "msg" else "max"
+        yield msgpack.packb({**body, k: _cut(body[k], max(0, body[k]["shape"][0] - 3))}, use_bin_type=True)
+    if body["kind"] == "result":
+        yield msgpack.packb({**body, "classes": _cut(body["classes"], 1)}, use_bin_type=True)
+
+
+def drop_counts(text: str, who: str) -> dict[str, int]:
+    m = re.findall(rf"\[{who}\] {who}: dropped (.*)", text)
+    return {k: int(v) for k, v in re.findall(r"([\w-]+): (\d+)", m[-1])} if m else {}
+
+
+def test_hostile_replays_and_broken_payloads_cost_no_batch(swarm, tmp_path, test_set):
+    import zenoh
+
+    from agents.graph import load_graph
+    from bus.session import BusConfig, close_session, open_session
+
+    graph = tmp_path / "irregular5.json"
+    graph.write_text(json.dumps({"nodes": 5, "edges": EDGES}))
+    count, n, run = 960, 5, "hostile"
+    pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
+    s = swarm("--eval", str(SHIPPED), "--agents", str(n), "--graph", str(graph), "--test-subset", str(count),
+              "--predictions", str(pred_csv), "--summary", str(summary), "--run", run)
+    hub = s.wait_line(r"hub (tcp/\S+)")[1].group(1)
+    session = open_session(BusConfig(hub=hub))
+    seen: dict[str, list[bytes]] = defaultdict(list)
+    newest = {"batch": -1, "outcomes": 0}
+    lock = threading.Lock()
+
+    def record(sample) -> None:
+        if sample.attachment is not None:  # our own
+            return
+        key, raw = str(sample.key_expr), sample.payload.to_bytes()
+        keep = 1 if key.endswith(("/episodes", "/weights")) else 4  # (episodes carry 200 KB of pixels)
+        with lock:
+            if len(seen[key]) < keep:  # the first payloads of every key: old by the time they come back
+                seen[key].append(raw)
+            if key.endswith("/world/episodes"):
+                newest["batch"] = max(newest["batch"], msgpack.unpackb(raw, raw=False)["batch"])
+            if key.endswith("/world/outcome"):
+                newest["outcomes"] += 1
+
+    sub = session.declare_subscriber(f"maic/{run}/**", record)
+    sent: dict[str, int] = defaultdict(int)
+    stop = threading.Event()
+
+    def attack() -> None:
+        pubs: dict[str, object] = {}
+        while not stop.is_set():
+            with lock:
+                todo = [(k, list(v)) for k, v in seen.items()]
+                b = newest["batch"]
+            for key, raws in todo:
+                if key.endswith("/world/control"):
+                    continue  # a replayed `stop` ends any run: secure mode's ACL is the answer (docs/SWARM.md)
+                pub = pubs.setdefault(key, session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK))
+                for raw in raws:
+                    for p in variants(raw, b):
+                        pub.put(p, attachment=b"hostile")
+                        sent[key.rsplit("/", 2)[-2] + "/" + key.rsplit("/", 1)[-1] if "/agent/" in key else key] += 1
+            time.sleep(0.1)
+
+    s.wait_line(r"\[agent 0\] agent 0 of 5 up")
+    th = threading.Thread(target=attack, daemon=True)
+    th.start()
+    try:
+        deadline = time.monotonic() + 120
+        while newest["outcomes"] < 11 and time.monotonic() < deadline and s.proc.poll() is None:
+            time.sleep(0.05)
+        stop.set()  # stop early, so that every hostile payload has arrived before the agents count their drops
+        th.join(5)
+        rc = s.finish(timeout=120)
+    finally:
+        stop.set()
+        sub.undeclare()
+        close_session(session)
+    assert rc == 0, s.text()
+    assert newest["outcomes"] >= 11 and sum(sent.values()) > 1000, (newest, sum(sent.values()))
+    fig = json.loads(summary.read_text())
+    assert fig["failed_batches"] == 0 and fig["disagreements"] == 0, fig
+    _, predicted = read_predictions(pred_csv)
+    ev, *_ = vectorized(SHIPPED, test_set, str(graph), n, count)
+    assert predicted == ev.predicted.tolist()
+    text = s.text()
+    assert "Traceback" not in text
+    episodes = sent[f"maic/{run}/world/episodes"]
+    g = load_graph(str(graph), n)
+    for i in range(n):
+        drops = drop_counts(text, f"agent {i}")
+        assert drops.get("episodes") == episodes, (i, drops, episodes)  # every one, none twice, none silently
+        assert drops.get("msg", 0) >= sum(sent[f"{j}/msg"] for j in g.in_neighbours(i)), (i, drops, dict(sent))
+        assert drops.get("consensus", 0) >= sum(sent[f"{j}/consensus"] for j in g.in_neighbours(i)), (i, drops)
+    assert drop_counts(text, "world").get("result", 0) > 0
