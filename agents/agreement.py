@@ -3,7 +3,8 @@
 Plain (the default): every round waits for every in-neighbour's payload, up to `--step-timeout`,
 so the nodes run in lockstep, stop at the same check round and hold the same max/min bit for bit.
 
-Lossy links (`--robust` with `--msg-wait W`): a round waits at most W for what is missing, then
+Lossy links (`--robust` with `--msg-wait`): a round waits at most W (`--round-wait`, by default
+`--msg-wait`) for what is missing, then
 advances without it (the running sums bring a lost payload's mass with the next one that gets
 through). A node stops at a check only when its window was complete (agents/consensus.py), so it
 holds the exact global max/min of that window, as does any other node that stops there; a node
@@ -46,6 +47,10 @@ class Consensus:
 
 def lossy(agent: "AgentNode") -> bool:
     return agent.swarm.robust and agent.swarm.msg_wait > 0
+
+
+def round_wait(agent: "AgentNode") -> float:
+    return agent.swarm.round_wait or agent.swarm.msg_wait
 
 
 def agree(agent: "AgentNode", b: int, q: torch.Tensor, tol: float, max_rounds: int) -> Consensus:
@@ -101,7 +106,7 @@ def collect_round(agent: "AgentNode", node: RatioConsensusNode, b: int, shape: t
     if not lossy(agent):
         agent.wait(agent._in_batch(b, ready), agent.swarm.step_timeout, missing, BatchError)
         return
-    if agent.wait(agent._in_batch(b, ready), agent.swarm.msg_wait) is None:
+    if agent.wait(agent._in_batch(b, ready), round_wait(agent)) is None:
         agent.lost["consensus"] += len(node.missing())
         dead = [j for j in node.missing() if time.monotonic() - agent.heard.get(j, 0.0) > agent.swarm.step_timeout]
         if dead:
@@ -119,5 +124,5 @@ def linger(agent: "AgentNode", b: int, final: dict) -> None:
 
     for _ in range(LINGER):
         _publish(agent, b, final)
-        if agent.wait(agent._in_batch(b, all_done), agent.swarm.msg_wait):
+        if agent.wait(agent._in_batch(b, all_done), round_wait(agent)):
             return

@@ -75,6 +75,8 @@ class SwarmConfig(DictConfig):
                          "(bus/faults.py; '' = none)", "faults")
     msg_wait: float = _f(0.0, "seconds an agent waits for an in-neighbour's step message or consensus payload before "
                               "treating it as lost (0 = never: wait up to --step-timeout)", "faults", min=0)
+    round_wait: float = _f(0.0, "seconds a consensus round waits for what is missing under --msg-wait (0 = --msg-wait)",
+                           "faults", min=0)
     msg_substitute: str = _f("zeros", "what replaces a lost step message: zeros or the neighbour's last message", "faults",
                              choices=("zeros", "last"))
 
@@ -95,6 +97,8 @@ class SwarmConfig(DictConfig):
         self.fault_spec()
         if self.msg_wait >= self.step_timeout:
             raise ConfigError(f"--msg-wait {self.msg_wait:g}: must be below --step-timeout {self.step_timeout:g}")
+        if self.round_wait >= self.step_timeout:
+            raise ConfigError(f"--round-wait {self.round_wait:g}: must be below --step-timeout {self.step_timeout:g}")
         if self.fault_spec().drop > 0 and not (self.robust and self.msg_wait > 0):
             raise ConfigError(f"--faults {self.faults}: dropping payloads needs --robust consensus and a --msg-wait "
                               "(plain consensus waits for every payload)")

@@ -152,3 +152,25 @@ def test_hostile_replays_and_broken_payloads_cost_no_batch(swarm, tmp_path, test
         assert drops.get("msg", 0) >= sum(sent[f"{j}/msg"] for j in g.in_neighbours(i)), (i, drops, dict(sent))
         assert drops.get("consensus", 0) >= sum(sent[f"{j}/consensus"] for j in g.in_neighbours(i)), (i, drops)
     assert drop_counts(text, "world").get("result", 0) > 0
+
+
+def test_the_issues_episodes_payload_is_refused_on_arrival():
+    """poses0 (48, 1, 5, 2) / image_ids (50,) with 50 images: a WireError (a counted drop) before it is stored."""
+    import torch
+
+    from agents.config import ModelConfig
+    from agents.payloads import check_episodes
+    from bus.wire import WireError
+
+    def ep(**over):
+        base = {"images": torch.zeros(50, 1, 28, 28), "poses0": torch.zeros(50, 1, 5, 2, dtype=torch.long),
+                "image_ids": torch.arange(50), "window": 4, "stride": 4, "horizon": 7, "tol": 1e-6, "max_rounds": 100,
+                "version": 3}
+        return {**base, **over}
+
+    check_episodes(ep(), 5, ModelConfig(window=4))
+    for bad, n in ((ep(poses0=torch.zeros(48, 1, 5, 2, dtype=torch.long)), 5), (ep(image_ids=torch.arange(49)), 5),
+                   (ep(), 4), (ep(window=5), 5), (ep(horizon=0), 5), (ep(poses0=torch.full((50, 1, 5, 2), 25)), 5),
+                   (ep(images=torch.full((50, 1, 28, 28), float("nan"))), 5), (ep(max_rounds=0), 5)):
+        with pytest.raises(WireError):
+            check_episodes(bad, n, ModelConfig(window=4))

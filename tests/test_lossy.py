@@ -98,7 +98,7 @@ def test_at_ten_percent_drop_every_episode_agrees_and_accuracy_holds(swarm, tmp_
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     count = 512
     s = swarm("--eval", str(SHIPPED), "--agents", "4", "--graph", "directed-ring", "--test-subset", str(count),
-              "--robust", "--msg-wait", "0.02", "--faults", "drop=0.1,seed=3",
+              "--robust", "--msg-wait", "0.1", "--round-wait", "0.02", "--faults", "drop=0.1,seed=3",
               "--predictions", str(pred_csv), "--summary", str(summary))
     assert s.finish(timeout=180) == 0, s.text()
     fig = _summary(summary)
@@ -108,3 +108,55 @@ def test_at_ten_percent_drop_every_episode_agrees_and_accuracy_holds(swarm, tmp_
     text = s.text()
     assert all(f"[agent {i}] agent {i}: faults drop=0.1" in text and f"agent {i}: lost after --msg-wait" in text for i in range(4))
     assert "dropped 0," not in text  # every agent's links did lose payloads
+
+
+def consensus_under_loss(graph, q: torch.Tensor, spec: str, msg_wait: float = 0.01, tol: float = 1e-6):
+    """Every agent's AgentNode consensus in its own thread over one Zenoh hub, with injected faults."""
+    import threading
+
+    from agents.agreement import agree
+    from agents.node import AgentNode
+    from agents.swarm_config import SwarmConfig
+    from bus.session import BusConfig, close_session, free_port, open_session
+
+    swarm = SwarmConfig(run="lossy", hub=f"tcp/127.0.0.1:{free_port()}", tol=tol, step_timeout=10, robust=True,
+                        msg_wait=msg_wait, faults=spec).validate()
+    session = open_session(BusConfig(hub=swarm.hub, serve_hub=True, listen=""))
+    results: dict[int, object] = {}
+    try:
+        nodes = [AgentNode(i, graph, swarm) for i in range(graph.n)]
+        for node in nodes:
+            node.session = session
+            node.declare(session)
+
+        def run(node):
+            try:
+                results[node.i] = agree(node, 0, q[node.i], tol, swarm.max_rounds)
+            except Exception as exc:  # reported by the caller
+                results[node.i] = exc
+
+        threads = [threading.Thread(target=run, args=(node,)) for node in nodes]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(60)
+        counts = [node.injector.counts["dropped"] for node in nodes]
+    finally:
+        close_session(session)
+    return results, counts
+
+
+@pytest.mark.parametrize("drop", [0.1, 0.3])
+@pytest.mark.parametrize("graph_name", ["directed-ring", "complete"])
+def test_robust_consensus_under_loss_ends_with_one_class_within_tol_of_the_mean(drop, graph_name):
+    from agents.graph import load_graph
+
+    graph = load_graph(graph_name, 4)
+    q = torch.randn(4, 6, 10, generator=torch.Generator().manual_seed(5))
+    results, dropped = consensus_under_loss(graph, q, f"drop={drop},seed=11")
+    assert all(not isinstance(r, Exception) for r in results.values()), results
+    mean = q.double().mean(0)
+    for i, r in results.items():
+        assert r.converged and (r.value - mean).abs().max() < 1e-6, (i, r.rounds, (r.value - mean).abs().max())
+        assert torch.equal(r.classes, results[0].classes)
+    assert torch.equal(results[0].classes, mean.argmax(-1)) and sum(dropped) > 0
