@@ -77,8 +77,8 @@ class SwarmConfig(DictConfig):
                               "treating it as lost (0 = never: wait up to --step-timeout)", "faults", min=0)
     round_wait: float = _f(0.0, "seconds a consensus round waits for what is missing under --msg-wait (0 = --msg-wait)",
                            "faults", min=0)
-    msg_substitute: str = _f("zeros", "what replaces a lost step message: zeros or the neighbour's last message", "faults",
-                             choices=("zeros", "last"))
+    msg_substitute: str = _f("last", "what replaces a lost step message: the neighbour's last message (measured better "
+                                     "than zeros, docs/SWARM.md) or zeros", "faults", choices=("last", "zeros"))
 
     def bus(self, serve_hub: bool = False) -> BusConfig:
         return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config)

@@ -120,6 +120,7 @@ def main() -> None:
     ap.add_argument("--msg-wait", type=float, default=0.1)
     ap.add_argument("--round-wait", type=float, default=0.02)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--substitute", default="zeros", choices=("zeros", "last"), help="--msg-substitute of the sweep")
     ap.add_argument("--drops", default=",".join(map(str, DROPS)), help="drop rates, comma-separated")
     ap.add_argument("--graphs", default=",".join(GRAPHS))
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "lossy_links.json"))
@@ -144,21 +145,23 @@ def main() -> None:
         rows.append({**swarm_row(args.model, g, args.images, []), "drop": None, "mode": "plain, no faults"})
         print(json.dumps(rows[-1]), flush=True)
         for p in drops:
-            extra = ["--robust", "--msg-wait", str(args.msg_wait), "--round-wait", str(args.round_wait), "--faults", f"drop={p},seed={args.seed}"]
+            extra = ["--robust", "--msg-wait", str(args.msg_wait), "--round-wait", str(args.round_wait), "--faults", f"drop={p},seed={args.seed}",
+                     "--msg-substitute", args.substitute]
             rows.append({**swarm_row(args.model, g, args.images, extra), "drop": p, "mode": "robust"})
             print(json.dumps(rows[-1]), flush=True)
             cons.append(consensus_row(g, p, args.round_wait, args.seed))
             print(json.dumps(cons[-1]), flush=True)
     g = graphs[0]
-    extra = ["--robust", "--msg-wait", str(args.msg_wait), "--round-wait", str(args.round_wait), "--faults", f"drop=0.3,seed={args.seed}", "--msg-substitute", "last"]
-    rows.append({**swarm_row(args.model, g, args.images, extra), "drop": 0.3, "mode": "robust, substitute last"})
+    extra = ["--robust", "--msg-wait", str(args.msg_wait), "--round-wait", str(args.round_wait), "--faults", f"drop=0.3,seed={args.seed}",
+             "--msg-substitute", "last" if args.substitute == "zeros" else "zeros"]
+    rows.append({**swarm_row(args.model, g, args.images, extra), "drop": 0.3, "mode": "robust, the other substitute"})
     print(json.dumps(rows[-1]), flush=True)
     plain_rows = [r for r in rows if r["drop"] is None]
     sweep = [r for r in rows if r["drop"] is not None and r["mode"] == "robust"]
     if args.figure:
         figure(sweep, cons, reference, Path(args.figure))
     Path(args.out).write_text(json.dumps({"images": args.images, "model": Path(args.model).name, "msg_wait": args.msg_wait, "round_wait": args.round_wait,
-                                          "seed": args.seed, "maic_eval_accuracy": reference, "swarm": rows,
+                                          "seed": args.seed, "substitute": args.substitute, "maic_eval_accuracy": reference, "swarm": rows,
                                           "plain": plain_rows, "consensus_alone": cons}, indent=1) + "\n")
     print(f"wrote {args.out} {args.figure}")
 

@@ -174,3 +174,71 @@ def test_the_issues_episodes_payload_is_refused_on_arrival():
                    (ep(images=torch.full((50, 1, 28, 28), float("nan"))), 5), (ep(max_rounds=0), 5)):
         with pytest.raises(WireError):
             check_episodes(bad, n, ModelConfig(window=4))
+
+
+def _traj(sender: int, batch: int, G: int, T: int, poses0, policy: str = "sample") -> dict:
+    import torch
+
+    poses = poses0[:, :, sender].reshape(G, 2)[None].repeat(T, 1, 1)
+    return {"sender": sender, "batch": batch, "version": 0, "policy": policy, "poses": poses,
+            "actions": torch.zeros(T - 1, G, dtype=torch.long), "log_prob": torch.zeros(G), "q": torch.zeros(G, 10)}
+
+
+def test_the_learner_drops_replays_of_applied_batches_and_takes_the_trajectory_that_fits():
+    import torch
+
+    from agents.graph import load_graph
+    from agents.net import AgentNet
+    from agents.swarm_config import SwarmConfig
+    from bus.wire import WireError
+    from learner.config import TrainConfig
+    from learner.server import LearnerNode
+
+    cfg = TrainConfig(agents=2)
+    net = AgentNet(cfg.model_config(1, 28, 28, 10))
+    node = LearnerNode(cfg, SwarmConfig(), load_graph("complete", 2), net, out="")
+    B, R, T = 3, 2, cfg.horizon
+    poses0 = torch.zeros(B, R, 2, 2, dtype=torch.long)
+    ep = {"batch": 4, "mode": "train", "images": torch.zeros(B, 1, 28, 28), "poses0": poses0, "image_ids": torch.arange(B),
+          "window": cfg.window, "stride": 0, "horizon": T, "tol": 1e-6, "max_rounds": 10, "version": 0, "policy": "sample"}
+    node._on_episodes(ep)
+    with pytest.raises(WireError, match="again"):
+        node._on_episodes(ep)  # only the first payload of a batch
+    bad = _traj(0, 4, B * R, T, poses0)
+    bad["q"] = torch.zeros(B * R, 9)
+    for part in (bad, _traj(0, 4, B * R, T, poses0), _traj(1, 4, B * R, T, poses0, policy="greedy")):
+        node._on_trajectory(part)
+    items = {k: node.box.get(k) for k in node.box.keys()}
+    assert node._pick(items, 4, 0) and tuple(items[("traj", 4, 0)]["q"].shape) == (B * R, 10)  # the one that fits
+    assert not node._pick(items, 4, 1) and node.drops.counts["trajectory"] == 2  # a wrong q, a wrong policy
+    node._floor = 4  # batch 4 applied: its replays are dropped, whatever they carry
+    for handler, msg in ((node._on_episodes, {**ep, "batch": 3}), (node._on_trajectory, _traj(1, 4, B * R, T, poses0)),
+                         (node._on_outcome, {"batch": 2, "ok": True})):
+        with pytest.raises(WireError, match="already applied"):
+            handler(msg)
+
+
+def test_the_world_keeps_the_newest_status_and_only_results_of_the_running_batch():
+    import torch
+
+    from agents.config import WorldConfig
+    from agents.swarm_config import SwarmConfig
+    from bus.wire import WireError
+    from learner.world_node import WorldNode
+
+    world = WorldNode(2, 10, WorldConfig(), SwarmConfig())
+    world._on_status({"version": 5, "batch": 9})
+    with pytest.raises(WireError, match="older"):
+        world._on_status({"version": 4, "batch": 12})  # a replay from before the last update
+    world._on_status({"version": 9, "batch": 3})  # a restarted learner: versions rise, its batch may go back
+    assert world.box.get(("status",))["version"] == 9
+    world._running = (7, 4)
+    ok = {"sender": 1, "batch": 7, "error": "", "classes": torch.tensor([1, 2, 3, 4])}
+    for msg, why in (({**ok, "batch": 6}, "running"), ({**ok, "classes": torch.tensor([1, 2])}, "shape"),
+                     ({**ok, "classes": torch.tensor([1, 2, 3, 10])}, "shape"), ({**ok, "sender": 2}, "2-agent")):
+        with pytest.raises(WireError, match=why):
+            world._on_result(msg)
+    world._on_result(ok)
+    with pytest.raises(WireError, match="second"):
+        world._on_result({**ok, "classes": torch.tensor([0, 0, 0, 0])})
+    assert torch.equal(world.box.get(("result", 7, 1))["classes"], ok["classes"])
