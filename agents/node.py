@@ -26,7 +26,8 @@ from typing import Any
 
 import torch
 
-from agents.agreement import BatchError, Consensus, agree, lossy
+from agents import agreement
+from agents.agreement import BatchError, Consensus, lossy
 from agents.config import ModelConfig
 from agents.consensus import smallest_window
 from agents.episode import run_episodes
@@ -243,7 +244,7 @@ class AgentNode(BusNode):
                                 lambda t, m: self.publish("msg", batch=b, step=t, message=m),
                                 lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train")
             t1 = time.perf_counter()
-            cons = agree(self, b, traj.q, ep["tol"], ep["max_rounds"])
+            cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"])
             t2 = time.perf_counter()
         except Aborted as exc:
             log.info("agent %d: batch %d aborted: %s", self.i, b, exc)
@@ -366,3 +367,7 @@ class AgentNode(BusNode):
         for k, m in zip(want, got):
             self._last_msg[k[3]] = m
         return got
+
+    def agree(self, b: int, q: torch.Tensor, tol: float, max_rounds: int) -> Consensus:
+        """Ratio consensus on q (G, M) with the in-neighbours: agents/agreement.py."""
+        return agreement.agree(self, b, q, tol, max_rounds)
