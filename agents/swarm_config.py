@@ -12,7 +12,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from agents.config import DictConfig
-from bus import keys
+from bus import faults, keys
+from bus.faults import FaultSpec
 from bus.session import DEFAULT_HUB, BusConfig
 
 POLICIES = ("greedy", "sample", "uniform")  # learner/evaluate.py's EVAL_POLICIES
@@ -72,6 +73,14 @@ class SwarmConfig(DictConfig):
     restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
     tls: str = _f("", "secure mode: a folder made by `maic keys`; every process is a client of the router hub over mutual "
                       "TLS and the hub enforces the graph (default: off; --hub then defaults to tls/127.0.0.1:7447)", "swarm")
+    faults: str = _f("", "lossy links: drop=P,dup=P,delay=Dms,seed=S applied per link to msg and consensus payloads "
+                         "(bus/faults.py; '' = none)", "faults")
+    msg_wait: float = _f(0.0, "seconds an agent waits for an in-neighbour's step message or consensus payload before "
+                              "treating it as lost (0 = never: wait up to --step-timeout)", "faults", min=0)
+    round_wait: float = _f(0.0, "seconds a consensus round waits for what is missing under --msg-wait (0 = --msg-wait)",
+                           "faults", min=0)
+    msg_substitute: str = _f("last", "what replaces a lost step message: the neighbour's last message (measured better "
+                                     "than zeros, docs/SWARM.md) or zeros", "faults", choices=("last", "zeros"))
 
     def bus(self, serve_hub: bool = False) -> BusConfig:
         return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config, tls=self.tls)
@@ -89,7 +98,22 @@ class SwarmConfig(DictConfig):
             raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file; give a Zenoh JSON5 config file")
         if self.tls:
             self._check_tls()
+        self.fault_spec()
+        if self.msg_wait >= self.step_timeout:
+            raise ConfigError(f"--msg-wait {self.msg_wait:g}: must be below --step-timeout {self.step_timeout:g}")
+        if self.round_wait >= self.step_timeout:
+            raise ConfigError(f"--round-wait {self.round_wait:g}: must be below --step-timeout {self.step_timeout:g}")
+        if self.fault_spec().drop > 0 and not (self.robust and self.msg_wait > 0):
+            raise ConfigError(f"--faults {self.faults}: dropping payloads needs --robust consensus and a --msg-wait "
+                              "(plain consensus waits for every payload)")
         return self
+
+    def fault_spec(self) -> FaultSpec:
+        """--faults parsed (ConfigError naming the flag when it does not)."""
+        try:
+            return faults.parse(self.faults)
+        except faults.FaultSpecError as exc:
+            raise ConfigError(f"--faults {self.faults}: {exc}") from None
 
     def _check_tls(self) -> None:
         """Secure mode: a keys folder, a tls/ hub (the loopback default becomes tls/127.0.0.1:7447), no JSON5 file."""
