@@ -42,12 +42,15 @@ def run_episodes(
     send: Callable[[int, torch.Tensor], None],
     receive: Callable[[int], torch.Tensor],
     record: bool,
+    trace: Callable[[int, torch.Tensor, torch.Tensor | None, agent_step.AgentState], None] | None = None,
 ) -> Trajectory:
     """Agent `agent`'s B·R episodes of the world's `episodes` payload `ep` (docs/WIRE.md).
 
     mix (1, K) averages the K = `senders` in-neighbours' messages; `send(t, m)` publishes this
     agent's step-t message (G, n_m); `receive(t)` returns the in-neighbours' step-t messages
-    (G, K, n_m); `record` keeps log π of the actions (only the learner needs it).
+    (G, K, n_m); `record` keeps log π of the actions (only the learner needs it); `trace(t, pose,
+    action, state)`, if given, sees every step's pose (G, 2), action (G,; None at the last step) and
+    state after the step: it only reads them (agents/node.py publishes a few rows for maic watch).
     """
     # long because: the same loop, in the same order, as learner/rollout.py's; kept whole to compare
     images, poses0 = ep["images"], ep["poses0"]
@@ -79,6 +82,8 @@ def run_episodes(
         out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=communicate and not last)
         state = out.state
         if last:
+            if trace is not None:
+                trace(t, pose, None, state)
             break
         if communicate:
             send(t, out.message)
@@ -89,6 +94,8 @@ def run_episodes(
         else:
             a = uniform[t]
         taken.append(a)
+        if trace is not None:
+            trace(t, pose, a, state)
         pose = world.move(pose, a, stride, H, W, f)
         poses.append(pose)
         # the next observation depends only on the pose: perceive it while the messages travel

@@ -30,6 +30,7 @@ from agents.episode import run_episodes
 from agents.graph import Graph
 from agents.net import AgentNet
 from agents.swarm_config import SwarmConfig
+from agents.trace import tracer
 from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 
@@ -85,7 +86,8 @@ class AgentNode(BusNode):
             subs += [Sub(keys.agent_msg(run, j), "msg", self._on_msg, j),
                      Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)]
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
-                   "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i))}, subs, session=session)
+                   "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i)),
+                   "trace": Pub(keys.agent_trace(run, i), drop=True)}, subs, session=session)
 
     def _on_episodes(self, msg: dict) -> None:
         if self._expect is not None and msg["batch"] < self._expect[0]:
@@ -194,7 +196,8 @@ class AgentNode(BusNode):
             t0 = time.perf_counter()
             traj = run_episodes(self.net, ep, self.i, self.mix, len(self.ins),
                                 lambda t, m: self.publish("msg", batch=b, step=t, message=m),
-                                lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train")
+                                lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train",
+                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish))
             t1 = time.perf_counter()
             cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"])
             t2 = time.perf_counter()

@@ -70,6 +70,8 @@ class SwarmConfig(DictConfig):
     checkpoint_every: int = _f(10, "learner updates between checkpoints", "swarm", min=1)
     robust: bool = _f(False, "loss-robust ratio consensus (running sums); off: every round waits for every payload", "faults")
     restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
+    trace: int = _f(4, "episodes per batch whose pose, action and class scores each agent publishes every step "
+                       "on agent/<i>/trace, for maic watch (0 = off)", "swarm", min=0)
 
     def bus(self, serve_hub: bool = False) -> BusConfig:
         return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config)

@@ -10,6 +10,7 @@
     maic/<run>/learner/weights           learner -> agents            versioned weights (also a queryable)
     maic/<run>/learner/status            learner -> world, anyone     version, last batch, replay check (also a queryable)
     maic/<run>/alive/<role>/<i>          liveliness tokens: role in world, agent, learner, supervisor
+    maic/<run>/agent/<i>/trace           agent i -> watchers          per step: poses, actions, class scores of a few episodes
 
 The sender of every per-agent key is the <i> in the key; payloads repeat it and a mismatch is dropped.
 """
@@ -60,6 +61,16 @@ def agent_result(run: str, i: int) -> str:
 def agent_results(run: str) -> str:
     """Every agent's result key (the world's one subscriber)."""
     return f"{_base(run)}/agent/*/result"
+
+
+def agent_trace(run: str, i: int) -> str:
+    """Agent i's per-step trace of a few episodes (maic watch draws it)."""
+    return f"{_base(run)}/agent/{int(i)}/trace"
+
+
+def agent_all(run: str, what: str) -> str:
+    """One per-agent key of every agent: maic/<run>/agent/*/<what> (a watcher's subscription)."""
+    return f"{_base(run)}/agent/*/{what}"
 
 
 def trajectory(run: str, i: int) -> str:
@@ -117,4 +128,5 @@ def all_data_keys(run: str, agents: int) -> list[str]:
     keys = [episodes(run), control(run), outcome(run), weights(run), status(run)]
     for i in range(agents):
         keys += [agent_msg(run, i), agent_consensus(run, i), agent_result(run, i), trajectory(run, i)]
+        keys.append(agent_trace(run, i))
     return keys

@@ -32,10 +32,12 @@ class BusTimeout(RuntimeError):
 class Pub:
     """A publisher on `key` (BusNode.open names it by its payload kind). Everything is BLOCK (nothing dropped under load;
     weights exceed 64 KB and are fragmented); `express` sends at once instead of batching, for the
-    per-step messages on the critical path."""
+    per-step messages on the critical path; `drop` uses congestion control DROP instead, for what
+    only watchers read (a slow watcher must never hold a sender back)."""
 
     key: str
     express: bool = False
+    drop: bool = False
 
 
 @dataclass(frozen=True)
@@ -70,8 +72,9 @@ class BusNode:
         import zenoh
 
         self.session = s = session if session is not None else open_session(self.bus)
-        block = zenoh.CongestionControl.BLOCK
-        self.pubs = {kind: s.declare_publisher(p.key, congestion_control=block, express=p.express) for kind, p in pubs.items()}
+        cc = zenoh.CongestionControl
+        self.pubs = {kind: s.declare_publisher(p.key, congestion_control=cc.DROP if p.drop else cc.BLOCK, express=p.express)
+                     for kind, p in pubs.items()}
         self._subs = [s.declare_subscriber(x.key, wire.listener(x.kind, self.run, self.drops, x.handler, x.sender)) for x in subs]
         self._subs += [s.declare_queryable(key, cb) for key, cb in (queryables or {}).items()]
         self._subs.append(s.liveliness().declare_subscriber(keys.alive_all(self.run), self._on_alive, history=alive_history))

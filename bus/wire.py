@@ -145,6 +145,11 @@ KINDS: dict[str, Kind] = {
         "agree": bool, "seconds": float,
     }),
     "control": Kind(1, {"batch": int, "command": Choice(COMMANDS), "reason": str}),
+    "trace": Kind(1, {
+        "batch": int, "step": int, "horizon": int, "window": int, "rows": Tensor(I64, 1), "image": Tensor(I64, 1),
+        "image_ids": Tensor(I64, 1), "pose": Tensor(I64, 2), "action": Tensor(I64, 1), "scores": Tensor(F32, 2),
+        "ins": Tensor(I64, 1), "pixels": Tensor(("uint8",), 4),
+    }),
 }
 
 

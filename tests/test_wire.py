@@ -40,6 +40,9 @@ def fields(kind: str) -> dict:
         "outcome": dict(batch=3, ok=True, reason="", labels=t(2, dtype=torch.long), predicted=t(G, dtype=torch.long),
                         agree=True, seconds=0.05),
         "control": dict(batch=3, command="abort", reason="agent 1 died"),
+        "trace": dict(batch=3, step=0, horizon=7, window=4, rows=t(2, dtype=torch.long), image=t(2, dtype=torch.long),
+                      image_ids=t(2, dtype=torch.long), pose=t(2, 2, dtype=torch.long), action=t(2, dtype=torch.long),
+                      scores=t(2, 10), ins=t(1, dtype=torch.long), pixels=t(2, 1, 28, 28, dtype=torch.uint8)),
     }[kind]
 
 
@@ -58,7 +61,8 @@ def body(kind_: str, **changes) -> bytes:
 
 
 def test_every_kind_has_a_sample():
-    assert set(KINDS) == {"episodes", "msg", "consensus", "result", "trajectory", "weights", "status", "outcome", "control"}
+    assert set(KINDS) == {"episodes", "msg", "consensus", "result", "trajectory", "weights", "status", "outcome", "control",
+                          "trace"}
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -208,7 +212,7 @@ def test_keys_scheme():
     for bad in ("a/b", "a*", "", "$x"):
         with pytest.raises(ValueError):
             keys.check_run(bad)
-    assert len(set(keys.all_data_keys("r", 3))) == 5 + 4 * 3
+    assert len(set(keys.all_data_keys("r", 3))) == 5 + 5 * 3
 
 
 def test_garbage_over_a_real_zenoh_session_is_dropped():
