@@ -21,6 +21,7 @@ from agents.graph import GraphError
 from agents.swarm_config import GROUPS, POLICIES, ConfigError
 from bus.session import BusError
 from deploy import experiment_cli, swarm_cli
+from deploy.watch import cli as watch_cli
 from learner.checkpoint import CheckpointError
 from learner.config import TrainConfig
 from learner.tensorboard import TensorBoardMissing
@@ -223,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     swarm_cli.add_commands(sub, eval_flags)
     experiment_cli.add_commands(sub, eval_flags)
+    watch_cli.add_commands(sub)
     return parser
 
 

@@ -152,16 +152,26 @@ def shutdown(children: list[Child]) -> None:
             c.proc.wait()
 
 
-def launch(plan: SwarmPlan) -> int:
-    """Host the hub, run the swarm, return its exit code."""
+def launch(plan: SwarmPlan, watch_port: int = -1) -> int:
+    """Host the hub, run the swarm (and `maic watch` on `watch_port` unless it is −1), return its exit code."""
     install()
     try:
-        return _launch(plan)
+        return _launch(plan, watch_port)
     except Shutdown:  # Ctrl-C before the children were started
         return 130
 
 
-def _launch(plan: SwarmPlan) -> int:
+def watcher(swarm: SwarmConfig, port: int) -> Child:
+    """`maic watch` beside the swarm: not supervised (its death only logs), stopped with the others."""
+    port = port or free_port()
+    where = ["--zenoh-config", swarm.zenoh_config] if swarm.zenoh_config else ["--hub", swarm.hub]
+    child = Child("watch", command("watch", *where, "--run", swarm.run, "--port", str(port)))
+    child.start()
+    log.info("maic swarm: watch at http://127.0.0.1:%d/", port)
+    return child
+
+
+def _launch(plan: SwarmPlan, watch_port: int = -1) -> int:
     swarm = plan.swarm
     session = None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
@@ -178,7 +188,12 @@ def _launch(plan: SwarmPlan) -> int:
         token = session.liveliness().declare_token(keys.alive(swarm.run, "supervisor", 0)) if session else None
         log.info("maic swarm: %s, %d agents on graph %s, run %r, %s", plan.mode, plan.train.agents, plan.train.graph,
                  swarm.run, where)
-        rc = supervise(children(plan, path), swarm)
+        watch = watcher(swarm, watch_port) if watch_port >= 0 else None
+        try:
+            rc = supervise(children(plan, path), swarm)
+        finally:
+            if watch is not None:
+                shutdown([watch])
         if token is not None:
             token.undeclare()
         if rc == 0:

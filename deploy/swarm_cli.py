@@ -47,6 +47,8 @@ def add_commands(sub, eval_flags=None) -> None:
     p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
     p.add_argument("--summary", default="", help="write the world's figures (accuracy, episodes/s, latencies) as JSON")
     p.add_argument("--resume", action="store_true", help="--train: the learner resumes from --out's last.pt")
+    p.add_argument("--watch", action="store_true", help="also start `maic watch` beside the swarm and print its URL")
+    p.add_argument("--watch-port", type=int, default=8050, help="--watch: the page's port (0 = a free one; default: 8050)")
     p.set_defaults(func=cmd_swarm, hub="auto")
 
     p = sub.add_parser("agent", help="one agent process")
@@ -158,7 +160,9 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     setup_logging("swarm")
     plan = plan_of(args)
     _graph(plan.train)  # refuse a bad graph before anything starts
-    exit_now(launch(plan))
+    if not 0 <= args.watch_port <= 65535:
+        raise ConfigError(f"--watch-port {args.watch_port}: a TCP port, 0..65535 (0 = a free one)")
+    exit_now(launch(plan, args.watch_port if args.watch else -1))
 
 
 def cmd_agent(args: argparse.Namespace) -> int:

@@ -1,0 +1,1 @@
+"""maic watch: a live view of a running swarm in the browser (docs/WATCH.md)."""

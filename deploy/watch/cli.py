@@ -1,0 +1,56 @@
+"""`maic watch [--hub ENDPOINT] [--run NAME] [--port 8050] [--tls DIR]`: the live page of a running swarm."""
+from __future__ import annotations
+
+import argparse
+
+from agents.swarm_config import ConfigError
+from bus import keys
+from bus.session import DEFAULT_HUB
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("watch", help="a live view of a running swarm in the browser (receive-only Zenoh session)")
+    p.add_argument("--hub", default=DEFAULT_HUB, help=f"Zenoh endpoint of the swarm's hub (default: {DEFAULT_HUB}; "
+                                                      "`maic swarm` prints its own)")
+    p.add_argument("--run", default="maic", help="the run name of the swarm (default: maic)")
+    p.add_argument("--port", type=int, default=8050, help="port of the page on --host (0 = a free one; default: 8050)")
+    p.add_argument("--host", default="127.0.0.1", help="address the page listens on (default: 127.0.0.1)")
+    p.add_argument("--tls", default="", help="secure mode: a folder made by `maic keys` (the observer's certificate)")
+    p.add_argument("--zenoh-config", default="", help="a Zenoh JSON5 config file used as it is (instead of --hub)")
+    p.add_argument("--every", type=float, default=2.0, help="seconds between two episode batches shown (default: 2)")
+    p.add_argument("--parent-pid", type=int, default=0, help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_watch)
+
+
+def check(args: argparse.Namespace) -> None:
+    """Every flag within what it allows, before anything opens: a one-line ConfigError."""
+    try:
+        keys.check_run(args.run)
+    except ValueError:
+        raise ConfigError(f"--run {args.run!r}: a name of letters, digits, '_', '-' or '.'") from None
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port {args.port}: a TCP port, 0..65535 (0 = a free one)")
+    if not args.hub:
+        raise ConfigError("--hub '': give a Zenoh endpoint such as tcp/127.0.0.1:7447")
+    if not args.every > 0:
+        raise ConfigError(f"--every {args.every}: must be above 0")
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from agents.lifecycle import install, setup_logging
+    from deploy.swarm_cli import exit_now
+    from deploy.watch.observer import observer_bus
+
+    check(args)
+    try:
+        bus = observer_bus(args.hub, args.tls, args.zenoh_config)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        from deploy.watch.server import serve
+    except ImportError as exc:
+        raise ConfigError(f"maic watch needs aiohttp ({exc}); install it with pip install 'maic[watch]'") from None
+    setup_logging("watch")
+    install(args.parent_pid)
+    serve(args.run, bus, args.host, args.port, args.every)
+    exit_now(0)

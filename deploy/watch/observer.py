@@ -1,0 +1,85 @@
+"""The watcher's Zenoh side: a receive-only session (the `observer` role) that hears what the page needs.
+
+It declares subscribers and a liveliness subscriber, nothing else: no publisher, no queryable, no
+liveliness token, no query, so the swarm cannot tell it is there (and secure mode's observer ACL,
+which may receive `maic/<run>/**` and put nothing, allows all of it). It leaves out the heavy keys
+the page does not need: `episodes` (the batch's pixels, ~200 KB), `weights` and `trajectories`;
+the traced images' pixels come in the traces' step 0.
+
+Callbacks run on Zenoh's threads: each payload is decoded and validated there (bus/wire.listener:
+bad input is dropped and counted), reduced to plain numbers (state.digest) and handed to the
+server's loop with `deliver`, which must be thread-safe (loop.call_soon_threadsafe).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import fields
+from pathlib import Path
+from typing import Any, Callable
+
+from bus import keys, wire
+from bus.session import DEFAULT_HUB, BusConfig, close_session, open_session
+from deploy.watch.state import digest
+
+log = logging.getLogger("maic.watch")
+
+Deliver = Callable[[str, tuple], None]  # ("payload", (kind, digest)) or ("alive", (role, i, alive))
+
+
+def observer_bus(hub: str = DEFAULT_HUB, tls: str = "", zenoh_config: str = "") -> BusConfig:
+    """The watcher's BusConfig: a plain loopback peer, or with `tls` secure mode's observer identity."""
+    if not tls:
+        return BusConfig(hub=hub, zenoh_config=zenoh_config)
+    if "tls" not in {f.name for f in fields(BusConfig)}:
+        raise ValueError("--tls: this maic has no secure mode (BusConfig has no tls field); run without --tls")
+    folder = Path(tls).expanduser()
+    for name in ("ca.crt", "observer.crt", "observer.key"):
+        if not (folder / name).is_file():
+            raise ValueError(f"--tls {tls}: no {name} there; make the folder with `maic keys`")
+    return BusConfig(hub=hub, zenoh_config=zenoh_config, tls=str(folder), identity="observer")  # type: ignore[call-arg]
+
+
+def subscriptions(run: str) -> list[tuple[str, str, Callable[[str], int | None] | int]]:
+    """(key expression, kind, sender) of everything the watcher hears."""
+    per_agent = [(keys.agent_all(run, what), kind, keys.sender_of) for what, kind in
+                 (("trace", "trace"), ("msg", "msg"), ("consensus", "consensus"), ("result", "result"))]
+    return per_agent + [(keys.outcome(run), "outcome", 0), (keys.status(run), "status", 0), (keys.control(run), "control", 0)]
+
+
+class Observer:
+    """The receive-only session; `open()` declares everything, `close()` ends it."""
+
+    def __init__(self, run: str, bus: BusConfig, deliver: Deliver):
+        self.run = keys.check_run(run)
+        self.bus = bus
+        self.deliver = deliver
+        self.drops = wire.Drops("maic watch")
+        self.session: Any = None
+        self._decls: list[Any] = []
+
+    def open(self) -> None:
+        self.session = s = open_session(self.bus)
+        for key, kind, sender in subscriptions(self.run):
+            self._decls.append(s.declare_subscriber(key, wire.listener(kind, self.run, self.drops, self._handler(kind), sender)))
+        self._decls.append(s.liveliness().declare_subscriber(keys.alive_all(self.run), self._on_alive, history=True))
+
+    def _handler(self, kind: str) -> Callable[[dict], None]:
+        def handle(msg: dict) -> None:
+            self.deliver("payload", (kind, digest(kind, msg)))
+
+        return handle
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        who = keys.parse_alive(str(sample.key_expr))
+        if who is None:
+            self.drops.drop("alive", f"not a liveliness key of run {self.run}", str(sample.key_expr))
+            return
+        self.deliver("alive", (who[0], who[1], sample.kind == zenoh.SampleKind.PUT))
+
+    def close(self) -> None:
+        if self.drops.total:
+            log.warning("maic watch: %s", self.drops.summary())
+        close_session(self.session)
+        self.session = None

@@ -1,0 +1,125 @@
+"""`maic watch` in a real browser (headless Chromium over the DevTools protocol, tests/cdp.py).
+
+A watcher started before the swarm, two swarms one after the other on the same hub (a restart):
+the page draws, for an episode batch of each, exactly the poses the agents published on the bus,
+shows the graph of the graph file, marks the processes that died and came back, and its
+screenshot is not blank. Skipped, with the reason, where Chromium or aiohttp is missing.
+"""
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from bus import keys, wire
+from bus.session import BusConfig, close_session, free_port, open_session
+
+pytest.importorskip("aiohttp", reason="maic watch needs aiohttp (pip install 'maic[watch]')")
+import cdp  # noqa: E402 - tests/cdp.py, after the skip: it drives Chromium with aiohttp
+if cdp.find() is None:
+    pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
+
+RUN = "watched"
+EDGES = [(0, 1), (1, 2), (2, 0), (0, 2)]  # src -> dst: dst hears src
+
+
+class Traces:
+    """What the agents published on agent/*/trace, as a plain subscriber sees it."""
+
+    def __init__(self, hub: str):
+        self.lock = threading.Lock()
+        self.poses: dict[tuple[int, int, int], list] = {}  # (batch, agent, step) -> poses of the traced rows
+        self.drops = wire.Drops("test")
+        self.session = open_session(BusConfig(hub=hub))
+        self.sub = self.session.declare_subscriber(keys.agent_all(RUN, "trace"),
+                                                   wire.listener("trace", RUN, self.drops, self._on, keys.sender_of))
+
+    def _on(self, msg: dict) -> None:
+        with self.lock:
+            self.poses[(msg["batch"], msg["sender"], msg["step"])] = msg["pose"].tolist()
+
+    def clear(self) -> None:
+        with self.lock:
+            self.poses.clear()
+
+    def of(self, batch: int, agent: int, horizon: int) -> list:
+        """[row][step] = [y, x], as the page keeps them."""
+        with self.lock:
+            steps = [self.poses[(batch, agent, t)] for t in range(horizon)]
+        return [[steps[t][r] for t in range(horizon)] for r in range(len(steps[0]))]
+
+
+def swarm(hub: str, graph: Path, data: Path, cwd: Path) -> None:
+    env = {**os.environ, "MAIC_DATA_DIR": str(data)}
+    out = subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--eval", "mnist-f4t7", "--agents", "3",
+                          "--graph", str(graph), "--test-subset", "640", "--episodes", "32", "--hub", hub, "--run", RUN],
+                         cwd=cwd, env=env, capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr
+
+
+async def drawn_episode(page, after: float) -> dict:
+    """The episode the page finished animating, shown after `after` (the watcher's clock)."""
+    return await page.wait_for(f"""(() => {{ const e = maicState.episode, d = maicState.drawn;
+        return e && e.t > {after} && d.step === e.horizon - 1 && d.batch === e.batch
+          ? {{batch: e.batch, horizon: e.horizon, poses: d.poses, edges: maicState.graph.edges,
+              alive: maicState.alive, restarts: maicState.restarts}} : null; }})()""", timeout=120)
+
+
+def check_against_bus(shown: dict, traces: Traces) -> None:
+    assert set(shown["poses"]) == {"0", "1", "2"}
+    for agent, poses in shown["poses"].items():
+        assert poses == traces.of(shown["batch"], int(agent), shown["horizon"]), f"agent {agent}, batch {shown['batch']}"
+    assert sorted(map(tuple, shown["edges"])) == sorted(EDGES)
+
+
+def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path, mnist_dir):
+    hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    graph = tmp_path / "g3.edgelist"
+    graph.write_text("".join(f"{a} {b}\n" for a, b in EDGES))
+    env = {**os.environ, "MAIC_DATA_DIR": str(mnist_dir)}
+    watch = subprocess.Popen([sys.executable, "-m", "deploy.cli", "watch", "--hub", hub, "--run", RUN, "--port", str(port),
+                              "--every", "0.3"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    traces = Traces(hub)
+    try:
+        assert watch.stdout.readline().strip() == f"http://127.0.0.1:{port}/"
+
+        async def run() -> dict:
+            async with cdp.Browser(f"http://127.0.0.1:{port}/") as page:
+                await page.wait_for("maicState.connected")
+                t0 = time.time()
+                await asyncio.get_running_loop().run_in_executor(None, swarm, hub, graph, mnist_dir, tmp_path)
+                first = await drawn_episode(page, t0)
+                check_against_bus(first, traces)
+                await page.wait_for("maicState.alive['world 0'] && !maicState.alive['world 0'].alive", 20)  # swarm 1 is over
+                traces.clear()
+                t1 = time.time()
+                await asyncio.get_running_loop().run_in_executor(None, swarm, hub, graph, mnist_dir, tmp_path)
+                second = await drawn_episode(page, t1)
+                check_against_bus(second, traces)
+                assert second["restarts"] >= 1
+                await page.wait_for("[0, 1, 2].every(i => maicState.alive['agent ' + i].deaths === 2)", 20)  # after each run
+                text = await page.eval("document.getElementById('alive').textContent")
+                assert "died 2×" in text
+                png = await page.screenshot()
+                return {"png": png, "second": second}
+
+        out = asyncio.run(run())
+    finally:
+        close_session(traces.session)
+        watch.terminate()
+        _, err = watch.communicate(timeout=20)
+    assert traces.drops.total == 0 and "dropped" not in err, err
+    shot = Path(os.environ.get("MAIC_WATCH_SCREENSHOT") or tmp_path / "watch.png")
+    shot.write_bytes(out["png"])
+    from PIL import Image, ImageStat
+
+    img = Image.open(io.BytesIO(out["png"])).convert("RGB")
+    assert img.size[0] >= 800 and len(img.getcolors(1 << 20) or []) > 50, "a blank screenshot"
+    assert max(ImageStat.Stat(img).stddev) > 20, "a blank screenshot"
