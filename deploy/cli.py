@@ -167,11 +167,35 @@ def write_predictions(path: str | Path, labels: Sequence[int], predicted: Sequen
 def cmd_show(args: argparse.Namespace) -> int:
     from deploy.show import show
 
+    for flag, value, ext in (("--gif", args.gif, ".gif"), ("--mp4", args.mp4, ".mp4")):
+        if value and not value.lower().endswith(ext):
+            raise ConfigError(f"{flag} {value}: name a {ext} file")
+    if args.gif or args.mp4:
+        return _animate(args)
     net, cfg, test, mix = _load_for_eval(args)
     first = args.first
     path = show(net, test.images[first : first + args.count], test.labels[first : first + args.count], mix, cfg.world_config(),
                 cfg.agents, args.out or default_show_path(args.checkpoint), args.policy, args.seed, cfg.communicate)
     print(path)
+    return 0
+
+
+def _animate(args: argparse.Namespace) -> int:
+    """--gif / --mp4: the episodes of `maic show` step by step (deploy/animate.py)."""
+    import shutil
+
+    from deploy.animate import animate
+
+    mp4 = args.mp4 if shutil.which("ffmpeg") else ""
+    if args.mp4 and not mp4:
+        print(f"maic show: no ffmpeg on PATH: {args.mp4} skipped", file=sys.stderr)
+        if not args.gif:
+            return 2
+    net, cfg, test, mix = _load_for_eval(args)
+    first, count = args.first, args.count
+    for out in (p for p in (args.gif, mp4) if p):
+        print(animate(net, test.images[first : first + count], test.labels[first : first + count], mix, cfg.world_config(),
+                      cfg.agents, out, args.policy, args.seed, cfg.communicate, args.fps))
     return 0
 
 
@@ -220,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=8, help="number of test images")
     p.add_argument("--first", type=int, default=0, help="index of the first test image")
     p.add_argument("--policy", default="greedy", choices=POLICIES, help="the policy the agents move by")
+    p.add_argument("--gif", default="", help="animate the episodes step by step into this GIF instead of the PNG")
+    p.add_argument("--mp4", default="", help="the same animation as an MP4 (needs ffmpeg on PATH; skipped otherwise)")
+    p.add_argument("--fps", type=float, default=2.0, help="--gif/--mp4: steps per second (default: 2)")
     p.set_defaults(func=cmd_show)
 
     swarm_cli.add_commands(sub, eval_flags)

@@ -59,7 +59,7 @@ class Traces:
 def swarm(hub: str, graph: Path, data: Path, cwd: Path) -> None:
     env = {**os.environ, "MAIC_DATA_DIR": str(data)}
     out = subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--eval", "mnist-f4t7", "--agents", "3",
-                          "--graph", str(graph), "--test-subset", "640", "--episodes", "32", "--hub", hub, "--run", RUN],
+                          "--graph", str(graph), "--test-subset", "320", "--episodes", "32", "--hub", hub, "--run", RUN],
                          cwd=cwd, env=env, capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr
 

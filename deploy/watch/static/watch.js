@@ -93,7 +93,8 @@ function drawEpisode(t) {
     const tmp = document.createElement("canvas"); tmp.width = im.W; tmp.height = im.H;
     tmp.getContext("2d").putImageData(img, 0, 0);
     g.imageSmoothingEnabled = false;
-    g.globalAlpha = 0.55; g.drawImage(tmp, 0, 0, cv.width, cv.height); g.globalAlpha = 1;
+    g.fillStyle = "#000"; g.fillRect(0, 0, cv.width, cv.height);
+    g.globalAlpha = 0.35; g.drawImage(tmp, 0, 0, cv.width, cv.height); g.globalAlpha = 1;
     for (const [a, ag] of Object.entries(e.agents)) {   // what was seen so far, at full brightness
       for (const [y, x] of ag.poses[r].slice(0, t + 1))
         g.drawImage(tmp, x, y, f, f, x * SCALE, y * SCALE, f * SCALE, f * SCALE);
@@ -106,7 +107,7 @@ function drawEpisode(t) {
       const [y, x] = path[path.length - 1];
       g.lineWidth = 3; g.strokeRect(x * SCALE, y * SCALE, f * SCALE, f * SCALE);
     }
-    g.fillStyle = "#000"; g.font = "11px sans-serif"; g.fillText(`t=${t}`, 3, 12);
+    g.fillStyle = "#fff"; g.font = "11px sans-serif"; g.fillText(`t=${t}`, 3, 12);
   });
   S.drawn.step = t;
   drawScores();
@@ -187,7 +188,9 @@ function drawGraph() {
   let out = `<defs><marker id="arrow" viewBox="0 0 10 10" refX="22" refY="5" markerWidth="6" markerHeight="6" orient="auto">
     <path d="M0,0 L10,5 L0,10 z" fill="#888"/></marker></defs>`;
   for (const [j, i] of S.graph.edges) {
-    const [x1, y1] = pos(j), [x2, y2] = pos(i);
+    let [x1, y1] = pos(j), [x2, y2] = pos(i);
+    const len = Math.hypot(x2 - x1, y2 - y1) || 1, ox = 4 * (y2 - y1) / len, oy = -4 * (x2 - x1) / len;  // j→i beside i→j
+    x1 += ox; x2 += ox; y1 += oy; y2 += oy;
     out += `<line data-from="${j}" data-to="${i}" x1="${x1}" y1="${y1}" x2="${x2}" y2="${y2}" marker-end="url(#arrow)"/>`;
   }
   for (let i = 0; i < n; i++) {
