@@ -81,7 +81,7 @@ def animate(net: AgentNet, images: torch.Tensor, labels: torch.Tensor, mix: torc
             mid.imshow(pics[k] * (mask if channels == 1 else mask[..., None]), cmap=cmap, vmin=0, vmax=1)
             width = 0.8 / agents
             for i in range(agents):
-                bottom.bar(torch.arange(M) + (i - (agents - 1) / 2) * width, scores[t, k, i], width,
+                bottom.bar((torch.arange(M) + (i - (agents - 1) / 2) * width).numpy(), scores[t, k, i].numpy(), width,
                            color=COLOURS[i % len(COLOURS)])
             bottom.set_ylim(0, 1)
             bottom.set_xticks(range(M))

@@ -5,4 +5,4 @@
 set -euo pipefail
 python -m pip install -q --upgrade pip
 python -m pip install -q "torch==2.14.1" "torchvision==0.29.1"
-python -m pip install -q -e ".[test,tsne,tensorboard]"
+python -m pip install -q -e ".[test,tsne,tensorboard,watch]"
