@@ -197,7 +197,7 @@ class AgentNode(BusNode):
             traj = run_episodes(self.net, ep, self.i, self.mix, len(self.ins),
                                 lambda t, m: self.publish("msg", batch=b, step=t, message=m),
                                 lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train",
-                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish))
+                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish) if self._watched() else None)
             t1 = time.perf_counter()
             cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"])
             t2 = time.perf_counter()
@@ -217,6 +217,15 @@ class AgentNode(BusNode):
             self.publish("trajectory", batch=b, version=self.version, policy=ep["policy"], poses=traj.poses,
                          actions=traj.actions, log_prob=traj.log_prob, q=traj.q)
         self.batches += 1
+
+    def _watched(self) -> bool:
+        """Tracing is on and someone (maic watch, any subscriber) listens on this agent's trace key."""
+        if self.swarm.trace <= 0:
+            return False
+        try:
+            return bool(self.pubs["trace"].matching_status.matching)
+        except Exception:  # a Zenoh without matching status: trace anyway (DROP keeps it harmless)
+            return True
 
     def _wait_receivers(self, ep: dict) -> None:
         """Wait until every process this batch sends to is visible (its token came after its subscribers)."""

@@ -51,7 +51,7 @@ def payload_sizes(trace: int) -> dict[str, int]:
             "trace_batch_per_agent": len(tr(0)) + 6 * len(tr(1))}
 
 
-def step_loop_cost(trace: int, batches: int = 60) -> dict[str, float]:
+def step_loop_cost(trace: int, batches: int = 200) -> dict[str, float]:
     """ms per batch of one agent's run_episodes (64 episodes, T=7, shipped model, fixed in-neighbour
     messages) without and with the trace callback publishing on a real Zenoh publisher, alternated."""
     import torch
@@ -76,17 +76,21 @@ def step_loop_cost(trace: int, batches: int = 60) -> dict[str, float]:
     pub = session.declare_publisher(keys.agent_trace("bench", 0), congestion_control=zenoh.CongestionControl.DROP)
     publish = lambda kind, **f: pub.put(wire.encode(kind, "bench", 0, **f))  # noqa: E731
     times: dict[str, list[float]] = {"off": [], "on": []}
+    cpu: dict[str, list[float]] = {"off": [], "on": []}  # process CPU time: robust to other jobs on the machine
     try:
         for b in range(batches):
             for mode in ("off", "on"):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 run_episodes(net, ep, 0, torch.ones(1, 1), 1, lambda t, m: None, lambda t: inbox, False,
                              tracer(net, ep, [1], trace, publish) if mode == "on" else None)
                 times[mode].append(time.perf_counter() - t0)
+                cpu[mode].append(time.process_time() - c0)
     finally:
         close_session(session)
     off, on = (1000 * statistics.median(times[m][5:]) for m in ("off", "on"))
-    return {"batch_ms_off": off, "batch_ms_on": on, "trace_ms_per_batch": on - off, "trace_fraction": (on - off) / off}
+    coff, con = (1000 * statistics.median(cpu[m][5:]) for m in ("off", "on"))
+    return {"batch_ms_off": off, "batch_ms_on": on, "trace_ms_per_batch": on - off, "trace_fraction": (on - off) / off,
+            "cpu_ms_off": coff, "cpu_ms_on": con, "cpu_fraction": (con - coff) / coff}
 
 
 def page(port: int, stop: threading.Event, counts: dict) -> None:
@@ -177,7 +181,8 @@ def main() -> None:
         print(f"| {c} | {m['episodes_per_s']:.0f} | {100 * m['episodes_per_s'] / base:.1f}% | {m['step_ms']:.3f} |")
     print(f"\npayload bytes: {sizes}")
     print(f"step loop, one agent, 64 episodes x 7 steps: {loop['batch_ms_off']:.2f} ms per batch without the trace, "
-          f"{loop['batch_ms_on']:.2f} ms with it (+{100 * loop['trace_fraction']:.1f}%)")
+          f"{loop['batch_ms_on']:.2f} ms with it (+{100 * loop['trace_fraction']:.1f}%); CPU {loop['cpu_ms_off']:.2f} → "
+          f"{loop['cpu_ms_on']:.2f} ms (+{100 * loop['cpu_fraction']:.1f}%)")
     out = {"command": " ".join(sys.argv), "images": args.images, "trace": args.trace, "repeats": args.repeats,
            "runs": rows, "median": med, "payload_bytes": sizes, "step_loop": loop, "cpus": os.cpu_count(),
            "load_average": os.getloadavg(), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -158,8 +158,8 @@ def _is_int(x: Any) -> bool:
 
 
 def _encode_field(spec: Any, value: Any, where: str) -> Any:
-    if isinstance(spec, Tensor):
-        out = encode_tensor(value)
+    if isinstance(spec, Tensor):  # a tensor, or one encode_tensor already made (a field sent many times)
+        out = value if isinstance(value, dict) else encode_tensor(value)
         if out["dtype"] not in spec.dtypes or len(out["shape"]) != spec.ndim:
             raise WireError(f"{where}: {out['dtype']} tensor of shape {out['shape']} (schema: {spec.dtypes}, {spec.ndim}-d)")
         return out
