@@ -16,6 +16,7 @@ import argparse
 import asyncio
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -135,10 +136,13 @@ def one(condition: str, args, tmp: Path) -> dict:
         reader.start()
     summary = tmp / f"{condition}.json"
     trace = 0 if condition == "plain" else args.trace
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    r1 = r0
     try:
         subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--eval", args.model, "--agents", "2", "--graph", "complete",
                         "--test-subset", str(args.images), "--hub", hub, "--trace", str(trace), "--summary", str(summary)],
                        env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the swarm's processes (the supervisor waited for them)
     finally:
         stop.set()
         if reader is not None:
@@ -146,9 +150,12 @@ def one(condition: str, args, tmp: Path) -> dict:
         if watch is not None:
             watch.terminate()
             watch.wait(20)
+    r2 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = lambda a, b: (b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime)  # noqa: E731
     s = json.loads(summary.read_text())
     return {"condition": condition, "episodes_per_s": s["episodes_per_s"], "step_ms": s["step_ms"],
-            "median_step_ms": s["median_step_ms"], "page_events": counts["events"]}
+            "median_step_ms": s["median_step_ms"], "page_events": counts["events"],
+            "swarm_cpu_s": cpu(r0, r1), "watch_cpu_s": cpu(r1, r2)}
 
 
 def main() -> None:
@@ -170,15 +177,19 @@ def main() -> None:
                 row = one(condition, args, Path(tmp))
                 rows.append(row)
                 print(f"repeat {r}: {condition:8s} {row['episodes_per_s']:7.1f} episodes/s, {row['step_ms']:.3f} ms/step, "
-                      f"{row['page_events']} events to the page", file=sys.stderr, flush=True)
-    med = {c: {k: statistics.median(x[k] for x in rows if x["condition"] == c) for k in ("episodes_per_s", "step_ms")}
-           for c in ("plain", "traced", "watched")}
+                      f"swarm CPU {row['swarm_cpu_s']:.1f} s, watcher CPU {row['watch_cpu_s']:.1f} s, "
+                      f"{row['page_events']} events to the page, load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
+    med = {c: {k: statistics.median(x[k] for x in rows if x["condition"] == c)
+               for k in ("episodes_per_s", "step_ms", "swarm_cpu_s", "watch_cpu_s")} for c in ("plain", "traced", "watched")}
     sizes = payload_sizes(args.trace)
     loop = step_loop_cost(args.trace)
     base = med["plain"]["episodes_per_s"]
-    print("| condition | episodes/s (median) | vs plain | ms per step |\n|---|---|---|---|")
+    cbase = med["plain"]["swarm_cpu_s"]
+    print("| condition | episodes/s (median) | vs plain | ms per step | swarm CPU s | vs plain | watcher CPU s |")
+    print("|---|---|---|---|---|---|---|")
     for c, m in med.items():
-        print(f"| {c} | {m['episodes_per_s']:.0f} | {100 * m['episodes_per_s'] / base:.1f}% | {m['step_ms']:.3f} |")
+        print(f"| {c} | {m['episodes_per_s']:.0f} | {100 * m['episodes_per_s'] / base:.1f}% | {m['step_ms']:.3f} | "
+              f"{m['swarm_cpu_s']:.1f} | {100 * m['swarm_cpu_s'] / cbase:.1f}% | {m['watch_cpu_s']:.1f} |")
     print(f"\npayload bytes: {sizes}")
     print(f"step loop, one agent, 64 episodes x 7 steps: {loop['batch_ms_off']:.2f} ms per batch without the trace, "
           f"{loop['batch_ms_on']:.2f} ms with it (+{100 * loop['trace_fraction']:.1f}%); CPU {loop['cpu_ms_off']:.2f} → "

@@ -23,7 +23,7 @@ def find() -> str | None:
 class Browser:
     """`async with Browser(url) as b: await b.eval("1+1")`: one headless Chromium showing `url`."""
 
-    def __init__(self, url: str, width: int = 1400, height: int = 1000):
+    def __init__(self, url: str, width: int = 1400, height: int = 1240):
         self.url, self.size = url, (width, height)
         self._ids = itertools.count(1)
 

@@ -56,20 +56,40 @@ class Traces:
         return [[steps[t][r] for t in range(horizon)] for r in range(len(steps[0]))]
 
 
-def swarm(hub: str, graph: Path, data: Path, cwd: Path) -> None:
+def swarm(hub: str, graph: Path, data: Path, cwd: Path, *extra: str) -> str:
     env = {**os.environ, "MAIC_DATA_DIR": str(data)}
     out = subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--eval", "mnist-f4t7", "--agents", "3",
-                          "--graph", str(graph), "--test-subset", "320", "--episodes", "32", "--hub", hub, "--run", RUN],
-                         cwd=cwd, env=env, capture_output=True, text=True, timeout=180)
+                          "--graph", str(graph), "--test-subset", "960", "--episodes", "32", "--hub", hub, "--run", RUN,
+                          *extra], cwd=cwd, env=env, capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr
+    return out.stderr
+
+
+def poll_outcomes(port: int, stop: threading.Event, seen: list) -> None:
+    """GET /state.json of `maic swarm --watch`'s watcher until `stop`; the most outcomes it held."""
+    import json
+    import urllib.request
+
+    while not stop.is_set():
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/state.json", timeout=2) as r:
+                seen.append(sum(e["type"] == "outcome" for e in json.loads(r.read())))
+        except OSError:
+            pass
+        time.sleep(0.2)
 
 
 async def drawn_episode(page, after: float) -> dict:
     """The episode the page finished animating, shown after `after` (the watcher's clock)."""
-    return await page.wait_for(f"""(() => {{ const e = maicState.episode, d = maicState.drawn;
+    try:
+        return await page.wait_for(f"""(() => {{ const e = maicState.episode, d = maicState.drawn;
         return e && e.t > {after} && d.step === e.horizon - 1 && d.batch === e.batch
           ? {{batch: e.batch, horizon: e.horizon, poses: d.poses, edges: maicState.graph.edges,
-              alive: maicState.alive, restarts: maicState.restarts}} : null; }})()""", timeout=120)
+              alive: maicState.alive, restarts: maicState.restarts}} : null; }})()""", timeout=60)
+    except AssertionError:
+        seen = await page.eval("JSON.stringify({outcomes: maicState.outcomes.length, episode: maicState.episode && "
+                               "maicState.episode.batch, drawn: maicState.drawn, events: maicState.events})")
+        raise AssertionError(f"no episode drawn after {after}; the page holds {seen}") from None
 
 
 def check_against_bus(shown: dict, traces: Traces) -> None:
@@ -100,14 +120,22 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
                 await page.wait_for("maicState.alive['world 0'] && !maicState.alive['world 0'].alive", 20)  # swarm 1 is over
                 traces.clear()
                 t1 = time.time()
-                await asyncio.get_running_loop().run_in_executor(None, swarm, hub, graph, mnist_dir, tmp_path)
-                second = await drawn_episode(page, t1)
+                inner, stop, seen = free_port(), threading.Event(), [0]  # swarm 2 also runs its own watcher (--watch)
+                poller = threading.Thread(target=poll_outcomes, args=(inner, stop, seen), daemon=True)
+                poller.start()
+                running = asyncio.get_running_loop().run_in_executor(
+                    None, swarm, hub, graph, mnist_dir, tmp_path, "--watch", "--watch-port", str(inner))
+                second = await drawn_episode(page, t1)  # while swarm 2 runs
+                png = await page.screenshot()
+                err = await running
+                stop.set()
+                poller.join(5)
+                assert f"watch at http://127.0.0.1:{inner}/" in err and max(seen) > 0
                 check_against_bus(second, traces)
-                assert second["restarts"] >= 1
+                await page.wait_for("maicState.restarts >= 1", 20)
                 await page.wait_for("[0, 1, 2].every(i => maicState.alive['agent ' + i].deaths === 2)", 20)  # after each run
                 text = await page.eval("document.getElementById('alive').textContent")
                 assert "died 2×" in text
-                png = await page.screenshot()
                 return {"png": png, "second": second}
 
         out = asyncio.run(run())

@@ -28,7 +28,7 @@ function apply(e) {
     case "msgs": for (const [i, n] of Object.entries(e.counts)) { S.msgs[i] = (S.msgs[i] || 0) + n; S.lit[i] = performance.now(); } break;
     case "outcome": S.outcomes.push(e); if (S.outcomes.length > 2000) S.outcomes.shift(); break;
     case "status": S.status.push(e); if (S.status.length > 2000) S.status.shift(); break;
-    case "alive": S.alive[e.name] = e; note(`${e.name} ${e.alive ? (e.deaths ? "is back" : "is alive") : "died"}`, e.t); drawAlive(); drawGraph(); break;
+    case "alive": S.alive[e.name] = e; note(`${e.name} ${e.alive ? (e.deaths ? "is back" : "is alive") : "died"}`, e.since); drawAlive(); drawGraph(); break;
     case "restart": S.restarts = e.restarts; S.outcomes = []; note("the world restarted: a new run of batches", e.t); break;
     case "failed": note(`batch ${e.batch} failed`, e.t); break;
     case "control": if (e.command === "stop") note(`the world stopped the run: ${e.reason}`, e.t); break;
