@@ -92,6 +92,29 @@ async def drawn_episode(page, after: float) -> dict:
         raise AssertionError(f"no episode drawn after {after}; the page holds {seen}") from None
 
 
+def predicted(path: Path) -> list[int]:
+    import csv
+
+    with open(path) as fh:
+        return [int(r["predicted"]) for r in csv.DictReader(fh)]
+
+
+def vectorized(graph: Path, data: Path, count: int) -> list[int]:
+    from agents.data import load_dataset
+    from agents.graph import load_graph
+    from learner.checkpoint import load_model
+    from learner.config import TrainConfig
+    from learner.evaluate import evaluate
+    from learner.models import resolve_model
+
+    net, ckpt = load_model(resolve_model("mnist-f4t7"))
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    test = load_dataset("mnist", False, data, download=False)
+    ev = evaluate(net, test.images[:count], test.labels[:count], load_graph(str(graph), 3).mix_matrix(), cfg.world_config(),
+                  3, "greedy", seed=0, communicate=cfg.communicate)
+    return ev.predicted.tolist()
+
+
 def check_against_bus(shown: dict, traces: Traces) -> None:
     assert set(shown["poses"]) == {"0", "1", "2"}
     for agent, poses in shown["poses"].items():
@@ -114,7 +137,8 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
             async with cdp.Browser(f"http://127.0.0.1:{port}/") as page:
                 await page.wait_for("maicState.connected")
                 t0 = time.time()
-                await asyncio.get_running_loop().run_in_executor(None, swarm, hub, graph, mnist_dir, tmp_path)
+                await asyncio.get_running_loop().run_in_executor(None, swarm, hub, graph, mnist_dir, tmp_path,
+                                                                 "--predictions", str(tmp_path / "pred.csv"))
                 first = await drawn_episode(page, t0)
                 check_against_bus(first, traces)
                 await page.wait_for("maicState.alive['world 0'] && !maicState.alive['world 0'].alive", 20)  # swarm 1 is over
@@ -144,6 +168,8 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
         watch.terminate()
         _, err = watch.communicate(timeout=20)
     assert traces.drops.total == 0 and "dropped" not in err, err
+    # watched and traced, the swarm still predicts exactly what the vectorized evaluator does
+    assert predicted(tmp_path / "pred.csv") == vectorized(graph, mnist_dir, 960)
     shot = Path(os.environ.get("MAIC_WATCH_SCREENSHOT") or tmp_path / "watch.png")
     shot.write_bytes(out["png"])
     from PIL import Image, ImageStat
