@@ -197,7 +197,7 @@ class AgentNode(BusNode):
             traj = run_episodes(self.net, ep, self.i, self.mix, len(self.ins),
                                 lambda t, m: self.publish("msg", batch=b, step=t, message=m),
                                 lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train",
-                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish) if self._watched() else None)
+                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish) if self._watched(b) else None)
             t1 = time.perf_counter()
             cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"])
             t2 = time.perf_counter()
@@ -218,9 +218,10 @@ class AgentNode(BusNode):
                          actions=traj.actions, log_prob=traj.log_prob, q=traj.q)
         self.batches += 1
 
-    def _watched(self) -> bool:
-        """Tracing is on and someone (maic watch, any subscriber) listens on this agent's trace key."""
-        if self.swarm.trace <= 0:
+    def _watched(self, batch: int) -> bool:
+        """Trace batch `batch`: tracing is on, it is one in `trace_every` (by id: every agent traces the
+        same batches), and someone (maic watch, any subscriber) listens on this agent's trace key."""
+        if self.swarm.trace <= 0 or batch % self.swarm.trace_every:
             return False
         try:
             return bool(self.pubs["trace"].matching_status.matching)

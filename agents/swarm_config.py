@@ -72,6 +72,8 @@ class SwarmConfig(DictConfig):
     restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
     trace: int = _f(4, "episodes per batch whose pose, action and class scores each agent publishes every step "
                        "on agent/<i>/trace, for maic watch (0 = off)", "swarm", min=0)
+    trace_every: int = _f(8, "trace one episode batch in N (batch id divisible by N, so that every agent traces the "
+                             "same ones; 1 = every batch)", "swarm", min=1)
 
     def bus(self, serve_hub: bool = False) -> BusConfig:
         return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config)

@@ -128,6 +128,13 @@ def one(condition: str, args, tmp: Path) -> dict:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     watch, reader, stop, counts = None, None, threading.Event(), {"events": 0}
+    sub_session = None
+    if condition == "subscribed":  # tracing on (a bare subscriber to the traces), no watcher: the agents' side only
+        from bus import keys
+        from bus.session import BusConfig, open_session
+
+        sub_session = open_session(BusConfig(hub=hub))
+        sub_session.declare_subscriber(keys.agent_all("maic", "trace"), lambda sample: None)
     if condition == "watched":
         watch = subprocess.Popen([sys.executable, "-m", "deploy.cli", "watch", "--hub", hub, "--port", str(port)], env=env,
                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -150,6 +157,10 @@ def one(condition: str, args, tmp: Path) -> dict:
         if watch is not None:
             watch.terminate()
             watch.wait(20)
+        if sub_session is not None:
+            from bus.session import close_session
+
+            close_session(sub_session)
     r2 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = lambda a, b: (b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime)  # noqa: E731
     s = json.loads(summary.read_text())
@@ -164,6 +175,8 @@ def main() -> None:
     p.add_argument("--images", type=int, default=3000)
     p.add_argument("--trace", type=int, default=4)
     p.add_argument("--model", default="mnist-f4t7")
+    p.add_argument("--conditions", default="plain,traced,watched",
+                   help="comma-separated, alternated: plain, traced, subscribed (a bare trace subscriber), watched")
     p.add_argument("--loop-only", action="store_true", help="only the in-process step-loop cost and the payload sizes")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "watch_overhead.json"))
     args = p.parse_args()
@@ -173,14 +186,15 @@ def main() -> None:
         return
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeats):
-            for condition in ("plain", "traced", "watched"):
+            order = tuple(args.conditions.split(","))
+            for condition in order[r % len(order):] + order[: r % len(order)]:  # rotated: no condition always runs first
                 row = one(condition, args, Path(tmp))
                 rows.append(row)
                 print(f"repeat {r}: {condition:8s} {row['episodes_per_s']:7.1f} episodes/s, {row['step_ms']:.3f} ms/step, "
                       f"swarm CPU {row['swarm_cpu_s']:.1f} s, watcher CPU {row['watch_cpu_s']:.1f} s, "
                       f"{row['page_events']} events to the page, load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
     med = {c: {k: statistics.median(x[k] for x in rows if x["condition"] == c)
-               for k in ("episodes_per_s", "step_ms", "swarm_cpu_s", "watch_cpu_s")} for c in ("plain", "traced", "watched")}
+               for k in ("episodes_per_s", "step_ms", "swarm_cpu_s", "watch_cpu_s")} for c in args.conditions.split(",")}
     sizes = payload_sizes(args.trace)
     loop = step_loop_cost(args.trace)
     base = med["plain"]["episodes_per_s"]

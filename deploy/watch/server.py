@@ -1,13 +1,15 @@
 """`maic watch`'s web server (aiohttp): the page, its assets, and one WebSocket that streams events.
 
-Zenoh's threads hand payloads to the loop (`loop.call_soon_threadsafe`); WatchState folds them in;
-every TICK the queued events go, as one JSON array, to every connected page. A page that connects
+Zenoh's threads append digested payloads to a deque (thread-safe appends, no wake-up of the loop
+per payload: a 2-agent evaluation sends a few thousand a second); every TICK the loop drains it
+into WatchState and sends the queued events, as one JSON array, to every connected page. A page that connects
 gets a snapshot first, so the watcher may start before or after the swarm. Every asset ships in
 deploy/watch/static (no CDN: these machines and many labs have no internet).
 """
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import math
@@ -48,7 +50,7 @@ class Watch:
         self.run, self.bus = run, bus
         self.pages: set[web.WebSocketResponse] = set()
         self.observer: Observer | None = None
-        self.loop: asyncio.AbstractEventLoop | None = None
+        self.inbox: collections.deque[tuple[str, tuple]] = collections.deque(maxlen=100_000)
 
     def app(self) -> web.Application:
         app = web.Application()
@@ -63,9 +65,8 @@ class Watch:
     # ------------------------------------------------------------------------------ lifecycle
 
     async def _start(self, app: web.Application) -> None:
-        self.loop = asyncio.get_running_loop()
         self.observer = Observer(self.run, self.bus, self._deliver)
-        await self.loop.run_in_executor(None, self.observer.open)
+        await asyncio.get_running_loop().run_in_executor(None, self.observer.open)
         app["pusher"] = asyncio.create_task(self._push())
 
     async def _stop(self, app: web.Application) -> None:
@@ -76,14 +77,8 @@ class Watch:
             await asyncio.get_running_loop().run_in_executor(None, self.observer.close)
 
     def _deliver(self, what: str, args: tuple) -> None:
-        """Zenoh's threads: hand the payload to the loop."""
-        loop = self.loop
-        if loop is None or loop.is_closed():
-            return
-        try:
-            loop.call_soon_threadsafe(self._apply, what, args)
-        except RuntimeError:  # the loop closed meanwhile
-            pass
+        """Zenoh's threads: queue the payload for the loop's next tick (deque.append is thread-safe)."""
+        self.inbox.append((what, args))
 
     def _apply(self, what: str, args: tuple) -> None:
         try:
@@ -98,6 +93,8 @@ class Watch:
     async def _push(self) -> None:
         while True:
             await asyncio.sleep(TICK)
+            while self.inbox:
+                self._apply(*self.inbox.popleft())
             events = self.state.flush()
             if events and self.pages:
                 text = _json(events)
