@@ -78,6 +78,8 @@ class Watch:
 
     def _deliver(self, what: str, args: tuple) -> None:
         """Zenoh's threads: queue the payload for the loop's next tick (deque.append is thread-safe)."""
+        if len(self.inbox) == self.inbox.maxlen and self.observer is not None:  # the loop is stuck: counted, not silent
+            self.observer.drops.drop("backlog", f"more than {self.inbox.maxlen} payloads waiting for the page's loop")
         self.inbox.append((what, args))
 
     def _apply(self, what: str, args: tuple) -> None:
