@@ -35,6 +35,7 @@ from agents.graph import Graph
 from agents.net import AgentNet
 from agents.payloads import WeightsCheck, check_episodes
 from agents.swarm_config import SwarmConfig
+from agents.trace import tracer
 from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 
@@ -93,7 +94,8 @@ class AgentNode(BusNode):
             subs += [Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)
                      for j in self.graph.out_neighbours(i) if j not in self.ins]
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
-                   "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i))}, subs, session=session)
+                   "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i)),
+                   "trace": Pub(keys.agent_trace(run, i), drop=True)}, subs, session=session)
 
     def _on_episodes(self, msg: dict) -> None:
         check_episodes(msg, self.n, self.net.cfg if self.net is not None else None)
@@ -242,7 +244,8 @@ class AgentNode(BusNode):
             t0 = time.perf_counter()
             traj = run_episodes(self.net, ep, self.i, self.mix, len(self.ins),
                                 lambda t, m: self.publish("msg", batch=b, step=t, message=m),
-                                lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train")
+                                lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train",
+                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish) if self._watched(b) else None)
             t1 = time.perf_counter()
             cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"])
             t2 = time.perf_counter()
@@ -262,6 +265,16 @@ class AgentNode(BusNode):
             self.publish("trajectory", batch=b, version=self.version, policy=ep["policy"], poses=traj.poses,
                          actions=traj.actions, log_prob=traj.log_prob, q=traj.q)
         self.batches += 1
+
+    def _watched(self, batch: int) -> bool:
+        """Trace batch `batch`: tracing is on, it is one in `trace_every` (by id: every agent traces the
+        same batches), and someone (maic watch, any subscriber) listens on this agent's trace key."""
+        if self.swarm.trace <= 0 or batch % self.swarm.trace_every:
+            return False
+        try:
+            return bool(self.pubs["trace"].matching_status.matching)
+        except Exception:  # a Zenoh without matching status: trace anyway (DROP keeps it harmless)
+            return True
 
     def _wait_receivers(self, ep: dict) -> None:
         """Wait until every process this batch sends to is visible (its token came after its subscribers)."""

@@ -52,6 +52,8 @@ def add_commands(sub, eval_flags=None) -> None:
     p.add_argument("--secure", action="store_true",
                    help="secure mode with fresh keys (a temporary CA, unless --tls DIR names keys): every process a client "
                         "of the supervisor's router hub over mutual TLS, the graph enforced by its access control")
+    p.add_argument("--watch", action="store_true", help="also start `maic watch` beside the swarm and print its URL")
+    p.add_argument("--watch-port", type=int, default=8050, help="--watch: the page's port (0 = a free one; default: 8050)")
     p.set_defaults(func=cmd_swarm, hub="auto")
 
     p = sub.add_parser("agent", help="one agent process")
@@ -170,6 +172,8 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     _graph(plan.train)  # refuse a bad graph before anything starts
     if args.secure and plan.swarm.zenoh_config:
         raise ConfigError(f"--secure with --zenoh-config {plan.swarm.zenoh_config}: choose one (--secure builds the sessions itself)")
+    if not 0 <= args.watch_port <= 65535:
+        raise ConfigError(f"--watch-port {args.watch_port}: a TCP port, 0..65535 (0 = a free one)")
     keys_dir = ""
     if args.secure and not plan.swarm.tls:  # fresh keys for this run only, in a 0700 temporary folder
         from deploy.keys import make_keys
@@ -177,7 +181,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         keys_dir = plan.swarm.tls = tempfile.mkdtemp(prefix="maic-keys-")
         make_keys(keys_dir, plan.train.agents)
     try:
-        rc = launch(plan)
+        rc = launch(plan, args.watch_port if args.watch else -1)
     finally:
         if keys_dir:
             shutil.rmtree(keys_dir, ignore_errors=True)

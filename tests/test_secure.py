@@ -256,17 +256,42 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
     from learner.evaluate import evaluate
     from learner.models import resolve_model
 
-    count, pred = 300, tmp_path / "pred.csv"
+    count, pred, port = 300, tmp_path / "pred.csv", free_port()
     s = swarm("--secure", "--eval", "mnist-f4t7", "--agents", "3", "--graph", "directed-ring", "--test-subset", str(count),
-              "--predictions", str(pred))
-    assert s.finish() == 0, s.text()
+              "--predictions", str(pred), "--watch", "--watch-port", str(port), "--trace-every", "1")
+    seen: dict[str, int] = {}
+    stop = threading.Event()
+    poller = threading.Thread(target=_poll_watch, args=(port, stop, seen), daemon=True)
+    poller.start()
+    try:
+        assert s.finish() == 0, s.text()
+    finally:
+        stop.set()
+        poller.join()
     s.wait_line(r"secure hub on tls/127\.0\.0\.1:\d+: mutual TLS")
+    # the watcher ran as the observer, whom the hub lets receive: it saw the outcomes and the traced episodes
+    assert seen.get("outcome", 0) >= 1 and seen.get("episode", 0) >= 1, seen
     net, data = load_model(resolve_model("mnist-f4t7"))
     cfg = TrainConfig.from_dict(data["config"])
     ev = evaluate(net, test_set.images[:count], test_set.labels[:count], load_graph("directed-ring", 3).mix_matrix(),
                   cfg.world_config(), 3, "greedy", seed=0, communicate=cfg.communicate)
     labels, predicted = read_predictions(pred)
     assert labels == test_set.labels[:count].tolist() and predicted == ev.predicted.tolist()
+
+
+def _poll_watch(port: int, stop: threading.Event, seen: dict) -> None:
+    """GET /state.json of `maic swarm --watch`'s watcher until `stop`; the most events of each type it held."""
+    import urllib.request
+
+    while not stop.is_set():
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/state.json", timeout=2) as r:
+                events = json.loads(r.read())
+        except OSError:
+            events = []
+        for kind in {e["type"] for e in events}:
+            seen[kind] = max(seen.get(kind, 0), sum(e["type"] == kind for e in events))
+        time.sleep(0.2)
 
 
 def test_secure_swarm_trains(swarm, tmp_path):

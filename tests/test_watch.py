@@ -1,0 +1,179 @@
+"""`maic watch` in a real browser (headless Chromium over the DevTools protocol, tests/cdp.py).
+
+A watcher started before the swarm, two swarms one after the other on the same hub (a restart):
+the page draws, for an episode batch of each, exactly the poses the agents published on the bus,
+shows the graph of the graph file, marks the processes that died and came back, and its
+screenshot is not blank. Skipped, with the reason, where Chromium or aiohttp is missing.
+"""
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from bus import keys, wire
+from bus.session import BusConfig, close_session, free_port, open_session
+
+pytest.importorskip("aiohttp", reason="maic watch needs aiohttp (pip install 'maic[watch]')")
+import cdp  # noqa: E402 - tests/cdp.py, after the skip: it drives Chromium with aiohttp
+if cdp.find() is None:
+    pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
+
+RUN = "watched"
+EDGES = [(0, 1), (1, 2), (2, 0), (0, 2)]  # src -> dst: dst hears src
+
+
+class Traces:
+    """What the agents published on agent/*/trace, as a plain subscriber sees it."""
+
+    def __init__(self, hub: str):
+        self.lock = threading.Lock()
+        self.poses: dict[tuple[int, int, int], list] = {}  # (batch, agent, step) -> poses of the traced rows
+        self.drops = wire.Drops("test")
+        self.session = open_session(BusConfig(hub=hub))
+        self.sub = self.session.declare_subscriber(keys.agent_all(RUN, "trace"),
+                                                   wire.listener("trace", RUN, self.drops, self._on, keys.sender_of))
+
+    def _on(self, msg: dict) -> None:
+        with self.lock:
+            self.poses[(msg["batch"], msg["sender"], msg["step"])] = msg["pose"].tolist()
+
+    def clear(self) -> None:
+        with self.lock:
+            self.poses.clear()
+
+    def of(self, batch: int, agent: int, horizon: int) -> list:
+        """[row][step] = [y, x], as the page keeps them."""
+        with self.lock:
+            steps = [self.poses[(batch, agent, t)] for t in range(horizon)]
+        return [[steps[t][r] for t in range(horizon)] for r in range(len(steps[0]))]
+
+
+def swarm(hub: str, graph: Path, data: Path, cwd: Path, *extra: str) -> str:
+    env = {**os.environ, "MAIC_DATA_DIR": str(data)}
+    out = subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--eval", "mnist-f4t7", "--agents", "3",
+                          "--graph", str(graph), "--test-subset", "960", "--episodes", "32", "--hub", hub, "--run", RUN,
+                          *extra], cwd=cwd, env=env, capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr
+    return out.stderr
+
+
+def poll_outcomes(port: int, stop: threading.Event, seen: list) -> None:
+    """GET /state.json of `maic swarm --watch`'s watcher until `stop`; the most outcomes it held."""
+    import json
+    import urllib.request
+
+    while not stop.is_set():
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/state.json", timeout=2) as r:
+                seen.append(sum(e["type"] == "outcome" for e in json.loads(r.read())))
+        except OSError:
+            pass
+        time.sleep(0.2)
+
+
+async def drawn_episode(page, after: float) -> dict:
+    """The episode the page finished animating, shown after `after` (the watcher's clock)."""
+    try:
+        return await page.wait_for(f"""(() => {{ const e = maicState.episode, d = maicState.drawn;
+        return e && e.t > {after} && d.step === e.horizon - 1 && d.batch === e.batch
+          ? {{batch: e.batch, horizon: e.horizon, poses: d.poses, edges: maicState.graph.edges,
+              alive: maicState.alive, restarts: maicState.restarts}} : null; }})()""", timeout=60)
+    except AssertionError:
+        seen = await page.eval("JSON.stringify({outcomes: maicState.outcomes.length, episode: maicState.episode && "
+                               "maicState.episode.batch, drawn: maicState.drawn, events: maicState.events})")
+        raise AssertionError(f"no episode drawn after {after}; the page holds {seen}") from None
+
+
+def predicted(path: Path) -> list[int]:
+    import csv
+
+    with open(path) as fh:
+        return [int(r["predicted"]) for r in csv.DictReader(fh)]
+
+
+def vectorized(graph: Path, data: Path, count: int) -> list[int]:
+    from agents.data import load_dataset
+    from agents.graph import load_graph
+    from learner.checkpoint import load_model
+    from learner.config import TrainConfig
+    from learner.evaluate import evaluate
+    from learner.models import resolve_model
+
+    net, ckpt = load_model(resolve_model("mnist-f4t7"))
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    test = load_dataset("mnist", False, data, download=False)
+    ev = evaluate(net, test.images[:count], test.labels[:count], load_graph(str(graph), 3).mix_matrix(), cfg.world_config(),
+                  3, "greedy", seed=0, communicate=cfg.communicate)
+    return ev.predicted.tolist()
+
+
+def check_against_bus(shown: dict, traces: Traces) -> None:
+    assert set(shown["poses"]) == {"0", "1", "2"}
+    for agent, poses in shown["poses"].items():
+        assert poses == traces.of(shown["batch"], int(agent), shown["horizon"]), f"agent {agent}, batch {shown['batch']}"
+    assert sorted(map(tuple, shown["edges"])) == sorted(EDGES)
+
+
+def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path, mnist_dir):
+    hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    graph = tmp_path / "g3.edgelist"
+    graph.write_text("".join(f"{a} {b}\n" for a, b in EDGES))
+    env = {**os.environ, "MAIC_DATA_DIR": str(mnist_dir)}
+    watch = subprocess.Popen([sys.executable, "-m", "deploy.cli", "watch", "--hub", hub, "--run", RUN, "--port", str(port),
+                              "--every", "0.3"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    traces = Traces(hub)
+    try:
+        assert watch.stdout.readline().strip() == f"http://127.0.0.1:{port}/"
+
+        async def run() -> dict:
+            async with cdp.Browser(f"http://127.0.0.1:{port}/") as page:
+                await page.wait_for("maicState.connected")
+                t0 = time.time()
+                await asyncio.get_running_loop().run_in_executor(None, swarm, hub, graph, mnist_dir, tmp_path,
+                                                                 "--predictions", str(tmp_path / "pred.csv"))
+                first = await drawn_episode(page, t0)
+                check_against_bus(first, traces)
+                await page.wait_for("maicState.alive['world 0'] && !maicState.alive['world 0'].alive", 20)  # swarm 1 is over
+                traces.clear()
+                t1 = time.time()
+                inner, stop, seen = free_port(), threading.Event(), [0]  # swarm 2 also runs its own watcher (--watch)
+                poller = threading.Thread(target=poll_outcomes, args=(inner, stop, seen), daemon=True)
+                poller.start()
+                running = asyncio.get_running_loop().run_in_executor(
+                    None, swarm, hub, graph, mnist_dir, tmp_path, "--watch", "--watch-port", str(inner))
+                second = await drawn_episode(page, t1)  # while swarm 2 runs
+                png = await page.screenshot()
+                err = await running
+                stop.set()
+                poller.join(5)
+                assert f"watch at http://127.0.0.1:{inner}/" in err and max(seen) > 0
+                check_against_bus(second, traces)
+                await page.wait_for("maicState.restarts >= 1", 20)
+                await page.wait_for("[0, 1, 2].every(i => maicState.alive['agent ' + i].deaths === 2)", 20)  # after each run
+                text = await page.eval("document.getElementById('alive').textContent")
+                assert "died 2×" in text
+                return {"png": png, "second": second}
+
+        out = asyncio.run(run())
+    finally:
+        close_session(traces.session)
+        watch.terminate()
+        _, err = watch.communicate(timeout=20)
+    assert traces.drops.total == 0 and "dropped" not in err, err
+    # watched and traced, the swarm still predicts exactly what the vectorized evaluator does
+    assert predicted(tmp_path / "pred.csv") == vectorized(graph, mnist_dir, 960)
+    shot = Path(os.environ.get("MAIC_WATCH_SCREENSHOT") or tmp_path / "watch.png")
+    shot.write_bytes(out["png"])
+    from PIL import Image, ImageStat
+
+    img = Image.open(io.BytesIO(out["png"])).convert("RGB")
+    assert img.size[0] >= 800 and len(img.getcolors(1 << 20) or []) > 50, "a blank screenshot"
+    assert max(ImageStat.Stat(img).stddev) > 20, "a blank screenshot"
