@@ -53,14 +53,19 @@ def round_wait(agent: "AgentNode") -> float:
     return agent.swarm.round_wait or agent.swarm.msg_wait
 
 
-def agree(agent: "AgentNode", b: int, q: torch.Tensor, tol: float, max_rounds: int) -> Consensus:
-    """Ratio consensus on q (G, M) with the in-neighbours (module docstring: the waits)."""
+def agree(agent: "AgentNode", b: int, q: torch.Tensor, tol: float, max_rounds: int,
+          record: list[torch.Tensor] | None = None, rows: int = 0) -> Consensus:
+    """Ratio consensus on q (G, M) with the in-neighbours (module docstring: the waits). `record`
+    gets the ratio estimate y/z of the first `rows` episodes each round (the traced ones, for maic watch)."""
     node = RatioConsensusNode(agent.i, q.double(), agent.out_degree, agent.ins, tol=tol, window=agent.window,
                               max_rounds=max_rounds, robust=agent.swarm.robust, n=agent.n)
     shape = tuple(q.shape)
     agent.heard = {j: time.monotonic() for j in agent.ins}
     while not node.done:
-        _publish(agent, b, node.outgoing())
+        p = node.outgoing()
+        if record is not None:
+            record.append((p["sigma_y"][:rows] / p["sigma_z"]).float())
+        _publish(agent, b, p)
         agent.round_at = (b, node.rounds)
         collect_round(agent, node, b, shape)
         node.advance()

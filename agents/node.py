@@ -35,7 +35,7 @@ from agents.graph import Graph
 from agents.net import AgentNet
 from agents.payloads import WeightsCheck, check_episodes
 from agents.swarm_config import SwarmConfig
-from agents.trace import tracer
+from agents.trace import traced_rows, tracer
 from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 
@@ -95,7 +95,7 @@ class AgentNode(BusNode):
                      for j in self.graph.out_neighbours(i) if j not in self.ins]
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
                    "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i)),
-                   "trace": Pub(keys.agent_trace(run, i), drop=True)}, subs, session=session)
+                   "trace": Pub(keys.agent_trace(run, i), drop=True), "rounds": Pub(keys.agent_rounds(run, i), drop=True)}, subs, session=session)
 
     def _on_episodes(self, msg: dict) -> None:
         check_episodes(msg, self.n, self.net.cfg if self.net is not None else None)
@@ -241,14 +241,20 @@ class AgentNode(BusNode):
             self._wait_receivers(ep)
             rows = ep["poses0"].shape[0] * ep["poses0"].shape[1]
             self._expect, self._max_rounds = (b, rows), ep["max_rounds"]
+            watched = self._watched(b)
             t0 = time.perf_counter()
             traj = run_episodes(self.net, ep, self.i, self.mix, len(self.ins),
                                 lambda t, m: self.publish("msg", batch=b, step=t, message=m),
                                 lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train",
-                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish) if self._watched(b) else None)
+                                tracer(self.net, ep, self.ins, self.swarm.trace, self.publish) if watched else None)
             t1 = time.perf_counter()
-            cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"])
+            traced = traced_rows(rows, self.swarm.trace) if watched else None
+            ratios: list[torch.Tensor] | None = [] if watched else None
+            cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"], ratios, len(traced) if watched else 0)
             t2 = time.perf_counter()
+            if watched and len(traced):  # maic watch draws the consensus of the traced episodes from this
+                self.publish("rounds", batch=b, rows=traced, ratio=torch.stack(ratios) if ratios else
+                             torch.zeros(0, len(traced), traj.q.shape[1]))
         except Aborted as exc:
             log.info("agent %d: batch %d aborted: %s", self.i, b, exc)
             return
@@ -381,6 +387,7 @@ class AgentNode(BusNode):
             self._last_msg[k[3]] = m
         return got
 
-    def agree(self, b: int, q: torch.Tensor, tol: float, max_rounds: int) -> Consensus:
+    def agree(self, b: int, q: torch.Tensor, tol: float, max_rounds: int,
+              record: list[torch.Tensor] | None = None, rows: int = 0) -> Consensus:
         """Ratio consensus on q (G, M) with the in-neighbours: agents/agreement.py."""
-        return agreement.agree(self, b, q, tol, max_rounds)
+        return agreement.agree(self, b, q, tol, max_rounds, record, rows)

@@ -11,6 +11,7 @@
     maic/<run>/learner/status            learner -> world, anyone     version, last batch, replay check (also a queryable)
     maic/<run>/alive/<role>/<i>          liveliness tokens: role in world, agent, learner, supervisor
     maic/<run>/agent/<i>/trace           agent i -> watchers          per step: poses, actions, class scores of a few episodes
+    maic/<run>/agent/<i>/rounds          agent i -> watchers          per traced batch: those episodes' ratio estimate per round
 
 The sender of every per-agent key is the <i> in the key; payloads repeat it and a mismatch is dropped.
 """
@@ -66,6 +67,11 @@ def agent_results(run: str) -> str:
 def agent_trace(run: str, i: int) -> str:
     """Agent i's per-step trace of a few episodes (maic watch draws it)."""
     return f"{_base(run)}/agent/{int(i)}/trace"
+
+
+def agent_rounds(run: str, i: int) -> str:
+    """Agent i's ratio estimates of the traced episodes per consensus round, once per traced batch."""
+    return f"{_base(run)}/agent/{int(i)}/rounds"
 
 
 def agent_all(run: str, what: str) -> str:
@@ -128,5 +134,5 @@ def all_data_keys(run: str, agents: int) -> list[str]:
     keys = [episodes(run), control(run), outcome(run), weights(run), status(run)]
     for i in range(agents):
         keys += [agent_msg(run, i), agent_consensus(run, i), agent_result(run, i), trajectory(run, i)]
-        keys.append(agent_trace(run, i))
+        keys += [agent_trace(run, i), agent_rounds(run, i)]
     return keys

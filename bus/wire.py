@@ -150,6 +150,7 @@ KINDS: dict[str, Kind] = {
         "image_ids": Tensor(I64, 1), "pose": Tensor(I64, 2), "action": Tensor(I64, 1), "scores": Tensor(F32, 2),
         "ins": Tensor(I64, 1), "pixels": Tensor(("uint8",), 4),
     }),
+    "rounds": Kind(1, {"batch": int, "rows": Tensor(I64, 1), "ratio": Tensor(F32, 3)}),
 }
 
 

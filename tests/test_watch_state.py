@@ -24,20 +24,18 @@ def trace(agent: int, batch: int, step: int, T: int = 3, ins=(1,)) -> dict:
             "pixels": torch.zeros(k if step == 0 else 0, 1, 12, 12, dtype=torch.uint8)}
 
 
-def consensus(agent: int, batch: int, rnd: int, value: float) -> dict:
-    y = torch.full((2, 3), value, dtype=torch.float64)
-    return {"sender": agent, "batch": batch, "round": rnd, "sigma_y": y, "sigma_z": torch.tensor(1.0, dtype=torch.float64),
-            "max": y, "min": y}
+def rounds(agent: int, batch: int, values: list[float]) -> dict:
+    """Agent `agent`'s `rounds` payload: its ratio estimate of the 2 traced rows, `values[k]` in round k."""
+    return {"sender": agent, "batch": batch, "rows": torch.arange(2),
+            "ratio": torch.tensor(values, dtype=torch.float32)[:, None, None].expand(len(values), 2, 3).contiguous()}
 
 
 def run_batch(state: WatchState, b: int, labels=(2, 0), predicted=(2, 1)) -> None:
     for t in range(3):
         for i in (0, 1):
             state.apply("trace", digest("trace", trace(i, b, t, ins=(1 - i,))))
-            state.apply("msg", {"agent": i, "batch": b, "step": t})
-    for r, (a, c) in enumerate([(1.0, 3.0), (2.0, 2.0)]):
-        state.apply("consensus", digest("consensus", consensus(0, b, r, a)))
-        state.apply("consensus", digest("consensus", consensus(1, b, r, c)))
+    state.apply("rounds", digest("rounds", rounds(0, b, [1.0, 2.0])))
+    state.apply("rounds", digest("rounds", rounds(1, b, [3.0, 2.0])))
     for i in (0, 1):
         state.apply("result", {"agent": i, "batch": b, "classes": list(predicted), "error": "", "rounds": 2})
     state.apply("outcome", {"batch": b, "ok": True, "labels": list(labels), "predicted": list(predicted)})
@@ -50,7 +48,7 @@ def test_a_batch_becomes_one_episode_event_with_the_traced_values():
     events = state.flush()
     kinds = [e["type"] for e in events]
     assert kinds.count("graph") == 2 and kinds.count("episode") == 1 and kinds.count("msgs") == 1
-    assert next(e for e in events if e["type"] == "msgs")["counts"] == {"0": 3, "1": 3}  # coalesced per agent
+    assert next(e for e in events if e["type"] == "msgs")["counts"] == {"0": 2, "1": 2}  # steps that sent, per agent
     ep = next(e for e in events if e["type"] == "episode")
     assert ep["agents"]["1"]["poses"] == [[[t, 1] for t in range(3)], [[t + 1, 1] for t in range(3)]]
     assert ep["agents"]["0"]["actions"][0] == [1, 1, -1] and ep["agents"]["0"]["classes"] == [2, 1]

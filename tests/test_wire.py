@@ -43,6 +43,7 @@ def fields(kind: str) -> dict:
         "trace": dict(batch=3, step=0, horizon=7, window=4, rows=t(2, dtype=torch.long), image=t(2, dtype=torch.long),
                       image_ids=t(2, dtype=torch.long), pose=t(2, 2, dtype=torch.long), action=t(2, dtype=torch.long),
                       scores=t(2, 10), ins=t(1, dtype=torch.long), pixels=t(2, 1, 28, 28, dtype=torch.uint8)),
+        "rounds": dict(batch=3, rows=t(2, dtype=torch.long), ratio=t(5, 2, 10)),
     }[kind]
 
 
@@ -62,7 +63,7 @@ def body(kind_: str, **changes) -> bytes:
 
 def test_every_kind_has_a_sample():
     assert set(KINDS) == {"episodes", "msg", "consensus", "result", "trajectory", "weights", "status", "outcome", "control",
-                          "trace"}
+                          "trace", "rounds"}
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -212,7 +213,7 @@ def test_keys_scheme():
     for bad in ("a/b", "a*", "", "$x"):
         with pytest.raises(ValueError):
             keys.check_run(bad)
-    assert len(set(keys.all_data_keys("r", 3))) == 5 + 5 * 3
+    assert len(set(keys.all_data_keys("r", 3))) == 5 + 6 * 3
 
 
 def test_garbage_over_a_real_zenoh_session_is_dropped():

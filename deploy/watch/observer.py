@@ -43,7 +43,7 @@ def observer_bus(hub: str = DEFAULT_HUB, tls: str = "", zenoh_config: str = "") 
 def subscriptions(run: str) -> list[tuple[str, str, Callable[[str], int | None] | int]]:
     """(key expression, kind, sender) of everything the watcher hears."""
     per_agent = [(keys.agent_all(run, what), kind, keys.sender_of) for what, kind in
-                 (("trace", "trace"), ("msg", "msg"), ("consensus", "consensus"), ("result", "result"))]
+                 (("trace", "trace"), ("rounds", "rounds"), ("result", "result"))]
     return per_agent + [(keys.outcome(run), "outcome", 0), (keys.status(run), "status", 0), (keys.control(run), "control", 0)]
 
 

@@ -3,7 +3,8 @@
 `digest` turns a decoded payload into the few plain numbers the page needs (on Zenoh's thread:
 tensors become lists there); `WatchState.apply` folds them in on the server's asyncio loop and
 queues events for the browsers; `flush` hands the queued events out at most every tick, so a fast
-swarm is coalesced: message counts are summed per agent, and an episode batch is shown (all its
+swarm is coalesced: message counts (from the traced batches' steps) are summed per agent, and an
+episode batch is shown (all its
 traced steps, consensus rounds and final classes at once, which the page then animates step by
 step) at most once every `every` seconds, when the world's outcome says the batch is over.
 """
@@ -22,14 +23,6 @@ ROUNDS = 400  # consensus rounds kept per agent and batch (the first ones; later
 BATCHES = 16  # batches whose traces are kept while they run
 
 
-RATIO_ROWS = 32  # rows of a consensus payload whose ratio estimates are kept (the traced ones are the first)
-
-
-def _ratio(msg: dict) -> Any:
-    """The agent's ratio estimate y/z of the first rows (sigma_y / sigma_z: both are this round's share)."""
-    return (msg["sigma_y"][:RATIO_ROWS] / msg["sigma_z"]).numpy()
-
-
 def digest(kind: str, msg: dict) -> dict[str, Any]:
     """The plain fields of a decoded payload that the page needs (Zenoh's thread; no shared state)."""
     i = msg["sender"]
@@ -42,10 +35,8 @@ def digest(kind: str, msg: dict) -> dict[str, Any]:
         if px.shape[0]:
             out["pixels"] = {"shape": list(px.shape), "data": base64.b64encode(px.contiguous().numpy().tobytes()).decode()}
         return out
-    if kind == "msg":
-        return {"agent": i, "batch": msg["batch"], "step": msg["step"]}
-    if kind == "consensus":
-        return {"agent": i, "batch": msg["batch"], "round": msg["round"], "ratio": _ratio(msg)}
+    if kind == "rounds":
+        return {"agent": i, "batch": msg["batch"], "ratios": msg["ratio"][:ROUNDS].numpy()}
     if kind == "result":
         return {"agent": i, "batch": msg["batch"], "classes": msg["classes"].tolist(), "error": msg["error"],
                 "rounds": msg["rounds"]}
@@ -159,18 +150,15 @@ class WatchState:
     def _on_trace(self, d: dict) -> None:
         self._batch(d["batch"]).traces.setdefault(d["agent"], {})[d["step"]] = d
         self.agents.add(d["agent"])
+        if d["step"] < d["horizon"] - 1:  # the agent sent its step message: its out-edges light up
+            self.counts[d["agent"]] = self.counts.get(d["agent"], 0) + 1
         edges = {(j, d["agent"]) for j in d["ins"]}
         if not edges <= self.edges:
             self.edges |= edges
             self.events.append(self.graph())
 
-    def _on_msg(self, d: dict) -> None:
-        self.counts[d["agent"]] = self.counts.get(d["agent"], 0) + 1
-
-    def _on_consensus(self, d: dict) -> None:
-        rounds = self._batch(d["batch"]).ratios.setdefault(d["agent"], {})
-        if len(rounds) < ROUNDS:
-            rounds[d["round"]] = d["ratio"]
+    def _on_rounds(self, d: dict) -> None:
+        self._batch(d["batch"]).ratios[d["agent"]] = dict(enumerate(d["ratios"]))
 
     def _on_result(self, d: dict) -> None:
         if not d["error"]:
