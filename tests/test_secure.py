@@ -295,10 +295,21 @@ def _poll_watch(port: int, stop: threading.Event, seen: dict) -> None:
 
 
 def test_secure_swarm_trains(swarm, tmp_path):
-    out = tmp_path / "run"
+    out, port = tmp_path / "run", free_port()
     s = swarm("--secure", "--train", "--agents", "2", "--graph", "complete", "--train-subset", "512", "--test-subset", "64",
-              "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--out", str(out))
-    assert s.finish(timeout=150) == 0, s.text()
+              "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--out", str(out),
+              "--watch", "--watch-port", str(port), "--trace-every", "1")
+    seen: dict[str, int] = {}
+    stop = threading.Event()
+    poller = threading.Thread(target=_poll_watch, args=(port, stop, seen), daemon=True)
+    poller.start()
+    try:
+        assert s.finish(timeout=150) == 0, s.text()
+    finally:
+        stop.set()
+        poller.join()
+    # a training run watched by the observer: the learner's status (loss, reward, version) reached the page
+    assert seen.get("status", 0) >= 2 and seen.get("outcome", 0) >= 1, seen
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
                     r"over (\d+) on-policy updates")[1]
     assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 2 * 512 // 64
