@@ -64,24 +64,50 @@ class WindowConv2d(nn.Conv2d):
     """nn.Conv2d (same parameters, same result) that runs as one matmul on small windows.
 
     A convolution of a fixed-size input is a linear map; on an f×f window with f ≤ 4 its dense
-    matrix (built each call by convolving the identity basis, which autograd differentiates) is
-    faster than mkldnn's convolution, whose backward pass costs ~1.5 ms per call here on a few
-    thousand 4×4 windows. Larger inputs use the ordinary convolution.
+    matrix (built by convolving the identity basis, which autograd differentiates) is faster than
+    mkldnn's convolution, whose backward pass costs ~1.5 ms per call here on a few thousand 4×4
+    windows. Larger inputs use the ordinary convolution. Where no gradient can reach the weights
+    (stage 2 freezes them; evaluation and the agents run without autograd) the matrix is built once
+    per weights version and reused: building it is itself a convolution (~0.25 ms), paid once per
+    step otherwise.
     """
 
     dense_limit = 256  # C·H·W up to which the dense matrix is used
+
+    def dense(self, channels: int, height: int, width: int, dtype: torch.dtype, device: torch.device):
+        """(matrix (C·H·W, O·H'·W'), bias (O·H'·W')) of the convolution on a (C, H, W) input."""
+        frozen = not (torch.is_grad_enabled() and (self.weight.requires_grad or self.bias.requires_grad))
+        key = (channels, height, width, dtype, device, self.weight._version, self.bias._version,
+               self.weight.data_ptr(), self.bias.data_ptr())
+        cached = getattr(self, "_dense", None)
+        if frozen and cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        if not frozen:
+            return self._build(channels, height, width, dtype, device)
+        with torch.inference_mode(False), torch.no_grad():  # a plain tensor: usable in and out of inference mode
+            matrix, bias = self._build(channels, height, width, dtype, device)
+        self._dense = (key, matrix, bias)
+        return matrix, bias
+
+    def _build(self, channels: int, height: int, width: int, dtype: torch.dtype, device: torch.device):
+        size = channels * height * width
+        basis = torch.eye(size, dtype=dtype, device=device).view(size, channels, height, width)
+        matrix = F.conv2d(basis, self.weight, None, self.stride, self.padding)  # (size, O, H', W')
+        out_h, out_w = matrix.shape[2:]
+        return matrix.reshape(size, -1), self.bias.repeat_interleave(out_h * out_w)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         rows, channels, height, width = x.shape
         size = channels * height * width
         if size > self.dense_limit:
             return super().forward(x)
-        basis = torch.eye(size, dtype=x.dtype, device=x.device).view(size, channels, height, width)
-        matrix = F.conv2d(basis, self.weight, None, self.stride, self.padding)  # (size, O, H', W')
-        out_h, out_w = matrix.shape[2:]
-        bias = self.bias.repeat_interleave(out_h * out_w)
-        out = torch.addmm(bias, x.reshape(rows, size), matrix.reshape(size, -1))
-        return out.view(rows, self.out_channels, out_h, out_w)
+        matrix, bias = self.dense(channels, height, width, x.dtype, x.device)
+        out = torch.addmm(bias, x.reshape(rows, size), matrix)
+        return out.view(rows, self.out_channels, -1).view(rows, self.out_channels, *self._out_hw(height, width))
+
+    def _out_hw(self, height: int, width: int) -> tuple[int, int]:
+        (kh, kw), (sh, sw), (ph, pw) = self.kernel_size, self.stride, self.padding
+        return (height + 2 * ph - kh) // sh + 1, (width + 2 * pw - kw) // sw + 1
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:

@@ -178,3 +178,28 @@ def test_window_conv_equals_conv2d_in_value_and_gradient(channels, out, f):
     g_want = torch.autograd.grad((want * probe).sum(), (conv.weight, conv.bias))
     for a, b in zip(g_got, g_want):
         assert torch.allclose(a, b, atol=1e-4)
+
+
+def test_window_conv_reuses_its_matrix_only_while_the_weights_stay_the_same():
+    """Frozen or without autograd the dense matrix is built once per weights version; a weights
+    update (in place, as Adam's) or a load builds it again, and the result is nn.Conv2d's throughout."""
+    from agents.net import WindowConv2d
+
+    torch.manual_seed(0)
+    conv = WindowConv2d(16, 16, 3, padding=1)
+    x = torch.randn(5, 16, 4, 4)
+    with torch.inference_mode():
+        first = conv(x)
+        assert conv._dense is not None and torch.equal(conv(x), first)
+    with torch.no_grad():
+        conv.weight.add_(0.5)  # what an optimizer step does
+    conv.weight.requires_grad_(False)
+    conv.bias.requires_grad_(False)
+    got = conv(x)  # grad mode on, weights frozen (stage 2): cached, then usable outside inference mode
+    assert torch.allclose(got, F.conv2d(x, conv.weight, conv.bias, padding=1), atol=1e-5)
+    assert not torch.allclose(got, first)
+    conv.load_state_dict({"weight": torch.zeros(16, 16, 3, 3), "bias": torch.ones(16)})
+    assert torch.equal(conv(x), torch.ones(5, 16, 4, 4))
+    xg = x.clone().requires_grad_(True)
+    (conv(xg) * torch.randn(5, 16, 4, 4)).sum().backward()  # a gradient to the input through the cached matrix
+    assert xg.grad is not None
