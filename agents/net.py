@@ -77,16 +77,18 @@ class WindowConv2d(nn.Conv2d):
     def dense(self, channels: int, height: int, width: int, dtype: torch.dtype, device: torch.device):
         """(matrix (C·H·W, O·H'·W'), bias (O·H'·W')) of the convolution on a (C, H, W) input."""
         frozen = not (torch.is_grad_enabled() and (self.weight.requires_grad or self.bias.requires_grad))
-        key = (channels, height, width, dtype, device, self.weight._version, self.bias._version,
-               self.weight.data_ptr(), self.bias.data_ptr())
-        cached = getattr(self, "_dense", None)
-        if frozen and cached is not None and cached[0] == key:
-            return cached[1], cached[2]
         if not frozen:
             return self._build(channels, height, width, dtype, device)
-        with torch.inference_mode(False), torch.no_grad():  # a plain tensor: usable in and out of inference mode
+        # reused only for the very same weights, compared element for element (a few thousand values:
+        # microseconds); version counters do not do: fused Adam updates the parameters without bumping them
+        shape = (channels, height, width, dtype, device)
+        cached = getattr(self, "_dense", None)
+        if (cached is not None and cached[0] == shape and torch.equal(cached[1], self.weight)
+                and torch.equal(cached[2], self.bias)):
+            return cached[3], cached[4]
+        with torch.inference_mode(False), torch.no_grad():  # plain tensors: usable in and out of inference mode
             matrix, bias = self._build(channels, height, width, dtype, device)
-        self._dense = (key, matrix, bias)
+            self._dense = (shape, self.weight.detach().clone(), self.bias.detach().clone(), matrix, bias)
         return matrix, bias
 
     def _build(self, channels: int, height: int, width: int, dtype: torch.dtype, device: torch.device):

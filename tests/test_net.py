@@ -191,8 +191,9 @@ def test_window_conv_reuses_its_matrix_only_while_the_weights_stay_the_same():
     with torch.inference_mode():
         first = conv(x)
         assert conv._dense is not None and torch.equal(conv(x), first)
-    with torch.no_grad():
-        conv.weight.add_(0.5)  # what an optimizer step does
+    opt = torch.optim.Adam(conv.parameters(), lr=0.1, fused=True)  # fused Adam bumps no version counter
+    conv(x).sum().backward()
+    opt.step()
     conv.weight.requires_grad_(False)
     conv.bias.requires_grad_(False)
     got = conv(x)  # grad mode on, weights frozen (stage 2): cached, then usable outside inference mode
