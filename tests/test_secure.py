@@ -26,6 +26,7 @@ from bus.acl import access_control  # noqa: E402
 from bus.session import BusConfig, BusError, close_session, free_port, open_hub, open_session  # noqa: E402
 from deploy.keys import make_keys  # noqa: E402
 from test_swarm import read_predictions, swarm, test_set  # noqa: E402,F401  (the Swarm fixtures)
+from watch_probe import poll_state  # noqa: E402
 
 RUN = "sec"
 RING4 = [[3], [0], [1], [2]]  # directed ring 0 -> 1 -> 2 -> 3 -> 0: agent i hears i-1 only
@@ -261,7 +262,7 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
               "--predictions", str(pred), "--watch", "--watch-port", str(port), "--trace-every", "1")
     seen: dict[str, int] = {}
     stop = threading.Event()
-    poller = threading.Thread(target=_poll_watch, args=(port, stop, seen), daemon=True)
+    poller = threading.Thread(target=poll_state, args=(port, stop, seen), daemon=True)
     poller.start()
     try:
         assert s.finish() == 0, s.text()
@@ -279,21 +280,6 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
     assert labels == test_set.labels[:count].tolist() and predicted == ev.predicted.tolist()
 
 
-def _poll_watch(port: int, stop: threading.Event, seen: dict) -> None:
-    """GET /state.json of `maic swarm --watch`'s watcher until `stop`; the most events of each type it held."""
-    import urllib.request
-
-    while not stop.is_set():
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/state.json", timeout=2) as r:
-                events = json.loads(r.read())
-        except OSError:
-            events = []
-        for kind in {e["type"] for e in events}:
-            seen[kind] = max(seen.get(kind, 0), sum(e["type"] == kind for e in events))
-        time.sleep(0.2)
-
-
 def test_secure_swarm_trains(swarm, tmp_path):
     out, port = tmp_path / "run", free_port()
     s = swarm("--secure", "--train", "--agents", "2", "--graph", "complete", "--train-subset", "512", "--test-subset", "64",
@@ -301,7 +287,7 @@ def test_secure_swarm_trains(swarm, tmp_path):
               "--watch", "--watch-port", str(port), "--trace-every", "1")
     seen: dict[str, int] = {}
     stop = threading.Event()
-    poller = threading.Thread(target=_poll_watch, args=(port, stop, seen), daemon=True)
+    poller = threading.Thread(target=poll_state, args=(port, stop, seen), daemon=True)
     poller.start()
     try:
         assert s.finish(timeout=150) == 0, s.text()

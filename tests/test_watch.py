@@ -23,6 +23,7 @@ from bus.session import BusConfig, close_session, free_port, open_session
 
 pytest.importorskip("aiohttp", reason="maic watch needs aiohttp (pip install 'maic[watch]')")
 import cdp  # noqa: E402 - tests/cdp.py, after the skip: it drives Chromium with aiohttp
+from watch_probe import poll_state  # noqa: E402
 if cdp.find() is None:
     pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
 
@@ -63,20 +64,6 @@ def swarm(hub: str, graph: Path, data: Path, cwd: Path, *extra: str) -> str:
                           *extra], cwd=cwd, env=env, capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr
     return out.stderr
-
-
-def poll_outcomes(port: int, stop: threading.Event, seen: list) -> None:
-    """GET /state.json of `maic swarm --watch`'s watcher until `stop`; the most outcomes it held."""
-    import json
-    import urllib.request
-
-    while not stop.is_set():
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/state.json", timeout=2) as r:
-                seen.append(sum(e["type"] == "outcome" for e in json.loads(r.read())))
-        except OSError:
-            pass
-        time.sleep(0.2)
 
 
 async def drawn_episode(page, after: float) -> dict:
@@ -144,8 +131,8 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
                 await page.wait_for("maicState.alive['world 0'] && !maicState.alive['world 0'].alive", 20)  # swarm 1 is over
                 traces.clear()
                 t1 = time.time()
-                inner, stop, seen = free_port(), threading.Event(), [0]  # swarm 2 also runs its own watcher (--watch)
-                poller = threading.Thread(target=poll_outcomes, args=(inner, stop, seen), daemon=True)
+                inner, stop, seen = free_port(), threading.Event(), {}  # swarm 2 also runs its own watcher (--watch)
+                poller = threading.Thread(target=poll_state, args=(inner, stop, seen), daemon=True)
                 poller.start()
                 running = asyncio.get_running_loop().run_in_executor(
                     None, swarm, hub, graph, mnist_dir, tmp_path, "--watch", "--watch-port", str(inner))
@@ -154,7 +141,7 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
                 err = await running
                 stop.set()
                 poller.join(5)
-                assert f"watch at http://127.0.0.1:{inner}/" in err and max(seen) > 0
+                assert f"watch at http://127.0.0.1:{inner}/" in err and seen.get("outcome", 0) > 0
                 check_against_bus(second, traces)
                 await page.wait_for("maicState.restarts >= 1", 20)
                 await page.wait_for("[0, 1, 2].every(i => maicState.alive['agent ' + i].deaths === 2)", 20)  # after each run
