@@ -77,6 +77,11 @@ def agree(agent: "AgentNode", b: int, q: torch.Tensor, tol: float, max_rounds: i
     return Consensus(mid.argmax(dim=-1), node.value, node.rounds, node.converged, float(node.spread))
 
 
+def _fields(p: dict) -> dict:
+    """A consensus payload as the node takes it: its fields, tensors in float64."""
+    return {f: p[f].double() if isinstance(p[f], torch.Tensor) else p[f] for f in FIELDS}
+
+
 def _publish(agent: "AgentNode", b: int, p: dict) -> None:
     agent.publish("consensus", batch=b, **{f: p[f] for f in FIELDS})
 
@@ -93,12 +98,12 @@ def collect_round(agent: "AgentNode", node: RatioConsensusNode, b: int, shape: t
                     agent.drops.drop("consensus", f"agent {j} batch {b} round {k}: " +
                                      ("a second payload" if taken else f"shapes do not fit {shape}"))
                     continue
-                node.receive(j, {f: p[f].double() if isinstance(p[f], torch.Tensor) else p[f] for f in FIELDS})
+                node.receive(j, _fields(p))
                 taken = True
         for j in agent.ins:  # a stopped in-neighbour's final payload, whatever its round
             for p in items.pop(("done", b, j), ()):
                 if tuple(p["sigma_y"].shape) == shape:
-                    node.receive(j, {f: p[f].double() if isinstance(p[f], torch.Tensor) else p[f] for f in FIELDS})
+                    node.receive(j, _fields(p))
                     break
         return True if not node.missing() or node.told else None
 

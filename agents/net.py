@@ -75,7 +75,7 @@ class WindowConv2d(nn.Conv2d):
     dense_limit = 256  # C·H·W up to which the dense matrix is used
 
     def dense(self, channels: int, height: int, width: int, dtype: torch.dtype, device: torch.device):
-        """(matrix (C·H·W, O·H'·W'), bias (O·H'·W')) of the convolution on a (C, H, W) input."""
+        """(matrix (C·H·W, O·H'·W'), bias (O·H'·W'), (H', W')) of the convolution on a (C, H, W) input."""
         frozen = not (torch.is_grad_enabled() and (self.weight.requires_grad or self.bias.requires_grad))
         if not frozen:
             return self._build(channels, height, width, dtype, device)
@@ -85,31 +85,27 @@ class WindowConv2d(nn.Conv2d):
         cached = getattr(self, "_dense", None)
         if (cached is not None and cached[0] == shape and torch.equal(cached[1], self.weight)
                 and torch.equal(cached[2], self.bias)):
-            return cached[3], cached[4]
+            return cached[3]
         with torch.inference_mode(False), torch.no_grad():  # plain tensors: usable in and out of inference mode
-            matrix, bias = self._build(channels, height, width, dtype, device)
-            self._dense = (shape, self.weight.detach().clone(), self.bias.detach().clone(), matrix, bias)
-        return matrix, bias
+            built = self._build(channels, height, width, dtype, device)
+            self._dense = (shape, self.weight.detach().clone(), self.bias.detach().clone(), built)
+        return built
 
     def _build(self, channels: int, height: int, width: int, dtype: torch.dtype, device: torch.device):
         size = channels * height * width
         basis = torch.eye(size, dtype=dtype, device=device).view(size, channels, height, width)
         matrix = F.conv2d(basis, self.weight, None, self.stride, self.padding)  # (size, O, H', W')
         out_h, out_w = matrix.shape[2:]
-        return matrix.reshape(size, -1), self.bias.repeat_interleave(out_h * out_w)
+        return matrix.reshape(size, -1), self.bias.repeat_interleave(out_h * out_w), (out_h, out_w)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         rows, channels, height, width = x.shape
         size = channels * height * width
         if size > self.dense_limit:
             return super().forward(x)
-        matrix, bias = self.dense(channels, height, width, x.dtype, x.device)
+        matrix, bias, (out_h, out_w) = self.dense(channels, height, width, x.dtype, x.device)
         out = torch.addmm(bias, x.reshape(rows, size), matrix)
-        return out.view(rows, self.out_channels, -1).view(rows, self.out_channels, *self._out_hw(height, width))
-
-    def _out_hw(self, height: int, width: int) -> tuple[int, int]:
-        (kh, kw), (sh, sw), (ph, pw) = self.kernel_size, self.stride, self.padding
-        return (height + 2 * ph - kh) // sh + 1, (width + 2 * pw - kw) // sw + 1
+        return out.view(rows, self.out_channels, out_h, out_w)
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:

@@ -248,11 +248,11 @@ class AgentNode(BusNode):
                                 lambda t: self._inbox(b, t, rows, self.net.cfg.message), ep["mode"] == "train",
                                 tracer(self.net, ep, self.ins, self.swarm.trace, self.publish) if watched else None)
             t1 = time.perf_counter()
-            traced = traced_rows(rows, self.swarm.trace) if watched else None
-            ratios: list[torch.Tensor] | None = [] if watched else None
-            cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"], ratios, len(traced) if watched else 0)
+            traced = traced_rows(rows, self.swarm.trace if watched else 0)
+            ratios: list[torch.Tensor] | None = [] if len(traced) else None
+            cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"], ratios, len(traced))
             t2 = time.perf_counter()
-            if watched and len(traced):  # maic watch draws the consensus of the traced episodes from this
+            if len(traced):  # maic watch draws the consensus of the traced episodes from this
                 self.publish("rounds", batch=b, rows=traced, ratio=torch.stack(ratios) if ratios else
                              torch.zeros(0, len(traced), traj.q.shape[1]))
         except Aborted as exc:

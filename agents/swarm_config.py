@@ -102,12 +102,12 @@ class SwarmConfig(DictConfig):
             raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file; give a Zenoh JSON5 config file")
         if self.tls:
             self._check_tls()
-        self.fault_spec()
+        spec = self.fault_spec()
         if self.msg_wait >= self.step_timeout:
             raise ConfigError(f"--msg-wait {self.msg_wait:g}: must be below --step-timeout {self.step_timeout:g}")
         if self.round_wait >= self.step_timeout:
             raise ConfigError(f"--round-wait {self.round_wait:g}: must be below --step-timeout {self.step_timeout:g}")
-        if self.fault_spec().drop > 0 and not (self.robust and self.msg_wait > 0):
+        if spec.drop > 0 and not (self.robust and self.msg_wait > 0):
             raise ConfigError(f"--faults {self.faults}: dropping payloads needs --robust consensus and a --msg-wait "
                               "(plain consensus waits for every payload)")
         return self

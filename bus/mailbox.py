@@ -48,11 +48,7 @@ class Mailbox:
 
     def discard(self, predicate: Callable[[Hashable], bool]) -> int:
         """Remove every item whose key matches; returns how many."""
-        with self._cond:
-            doomed = [k for k in self._items if predicate(k)]
-            for k in doomed:
-                del self._items[k]
-            return len(doomed)
+        return len(self.take(predicate))
 
     def take(self, predicate: Callable[[Hashable], bool]) -> list[tuple[Hashable, Any]]:
         """Remove and return every (key, value) whose key matches (so that the caller can count them)."""

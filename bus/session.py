@@ -141,7 +141,7 @@ def open_hub(cfg: BusConfig, access_control: dict) -> zenoh.Session:
     try:
         session = zenoh.open(conf)
     except Exception as exc:
-        cause = re.sub(r"\s+at \S+\.rs:\d+\.?", "", " ".join(str(exc).split()))
+        cause = _cause(exc)
         raise BusError(f"cannot open the secure hub on {cfg.hub}: {cause}; is another hub serving it? choose a free "
                        f"--hub tls/HOST:PORT") from None
     _close_at_exit(session)
@@ -165,10 +165,15 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
             fix = "is another maic world or swarm serving it? stop it, or choose a free --hub tcp/127.0.0.1:PORT"
         else:
             fix = "check --hub (the endpoint the world or the swarm listens on)"
-        cause = re.sub(r"\s+at \S+\.rs:\d+\.?", "", " ".join(str(exc).split()))  # Zenoh's Rust source locations
+        cause = _cause(exc)
         raise BusError(f"cannot open a Zenoh session ({where}): {cause}; {fix}") from None
     _close_at_exit(session)
     return session
+
+
+def _cause(exc: Exception) -> str:
+    """Zenoh's error on one line, without its Rust source locations."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", " ".join(str(exc).split()))
 
 
 def close_session(session: zenoh.Session | None) -> None:

@@ -120,10 +120,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from learner.train import describe
 
     cfg = config_from_args(args).validate()
-    if not under_launcher() or os.environ.get("RANK", "0") == "0":
-        procs = f", {cfg.nproc} processes" if cfg.nproc > 1 and not under_launcher() else ""
-        print(f"maic train: {describe(cfg)}{procs} -> {cfg.out}", file=sys.stderr)
-    if cfg.nproc > 1 and not under_launcher():
+    launched = under_launcher()  # torchrun started this process as one of several
+    spawn = cfg.nproc > 1 and not launched
+    if not launched or os.environ.get("RANK", "0") == "0":
+        print(f"maic train: {describe(cfg)}{f', {cfg.nproc} processes' if spawn else ''} -> {cfg.out}", file=sys.stderr)
+    if spawn:
         launch(cfg.nproc, train_process, cfg.to_dict(), args.resume)
     else:
         train_process(cfg.to_dict(), args.resume)

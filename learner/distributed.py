@@ -79,8 +79,7 @@ def under_launcher() -> bool:
 
 def from_environment(device: str) -> Group | None:
     """The group torchrun (or `launch`) described in the environment, joined; None when there is none."""
-    size = int(os.environ.get("WORLD_SIZE", "1"))
-    if size <= 1:
+    if not under_launcher():
         return None
     if not dist.is_initialized():
         dist.init_process_group(backend(device))
@@ -109,11 +108,9 @@ def launch(nproc: int, fn: Callable[..., Any], *args: Any) -> None:
 
     fn must be importable (a module-level function); an exception in any process is raised here.
     """
-    import socket
-
     import torch.multiprocessing as mp
 
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    from bus.session import free_port
+
+    port = free_port()
     mp.start_processes(_worker, args=(nproc, port, fn, args), nprocs=nproc, start_method="spawn", join=True)

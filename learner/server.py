@@ -145,6 +145,8 @@ class LearnerNode(BusNode):
         if not 0 <= msg["sender"] < self.n:
             raise wire.WireError(f"trajectory from agent {msg['sender']} of a {self.n}-agent swarm")
         self._not_old(msg, "trajectory")
+        if isinstance(self.box.get(("traj", msg["batch"], msg["sender"])), dict):  # _pick took one: the key holds it
+            raise wire.WireError(f"a trajectory of agent {msg['sender']} for batch {msg['batch']} after one was taken")
         if self.box.append(("traj", msg["batch"], msg["sender"]), msg):  # candidates: the first that fits is taken
             raise wire.WireError(f"more than 16 trajectories of agent {msg['sender']} for batch {msg['batch']}")
 
