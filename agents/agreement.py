@@ -118,7 +118,7 @@ def collect_round(agent: "AgentNode", node: RatioConsensusNode, b: int, shape: t
         return
     if agent.wait(agent._in_batch(b, ready), round_wait(agent)) is None:
         agent.lost["consensus"] += len(node.missing())
-        dead = [j for j in node.missing() if time.monotonic() - agent.heard.get(j, 0.0) > agent.swarm.step_timeout]
+        dead = agent.silent(node.missing())
         if dead:
             raise BatchError(f"agent {agent.i}: batch {b} consensus round {k}: nothing at all from agent "
                                    f"{', '.join(map(str, dead))} for {agent.swarm.step_timeout:g} s "

@@ -33,7 +33,7 @@ from agents.consensus import smallest_window
 from agents.episode import run_episodes
 from agents.graph import Graph
 from agents.net import AgentNet
-from agents.payloads import WeightsCheck, check_episodes
+from agents.payloads import WeightsCheck, check_episodes, fits_network
 from agents.swarm_config import SwarmConfig
 from agents.trace import traced_rows, tracer
 from bus import keys, wire
@@ -237,7 +237,7 @@ class AgentNode(BusNode):
         self.heard = {j: time.monotonic() for j in self.ins}
         try:
             self._switch_weights(ep["version"], b)
-            check_episodes(ep, self.n, self.net.cfg)
+            fits_network(ep, self.net.cfg)  # the rest was checked on arrival (_on_episodes)
             self._wait_receivers(ep)
             rows = ep["poses0"].shape[0] * ep["poses0"].shape[1]
             self._expect, self._max_rounds = (b, rows), ep["max_rounds"]
@@ -364,13 +364,18 @@ class AgentNode(BusNode):
         self.consumed = t
         return torch.stack(got, dim=1)
 
+    def silent(self, among: list[int]) -> list[int]:
+        """The in-neighbours among `among` not heard from for --step-timeout: dead, under lossy links."""
+        now = time.monotonic()
+        return [j for j in among if now - self.heard.get(j, 0.0) > self.swarm.step_timeout]
+
     def _lossy_inbox(self, b: int, t: int, want: list, ready, shape: tuple[int, int]) -> list[torch.Tensor]:
         """--msg-wait: what came within it; a message still missing is lost and replaced (--msg-substitute);
         an in-neighbour not heard from at all for --step-timeout is dead (BatchError)."""
         got = self.wait(self._in_batch(b, ready), self.swarm.msg_wait)
         if got is None:
             have = {k: self.box.pop(k) for k in want}  # under the wait's checks: only messages that fit are left
-            dead = [k[3] for k, m in have.items() if m is None and time.monotonic() - self.heard.get(k[3], 0.0) > self.swarm.step_timeout]
+            dead = self.silent([k[3] for k, m in have.items() if m is None])
             if dead:
                 raise BatchError(f"agent {self.i}: batch {b} step {t}: nothing from agent {', '.join(map(str, dead))} "
                                  f"for {self.swarm.step_timeout:g} s (key {keys.agent_msg(self.run, dead[0])})")

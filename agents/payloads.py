@@ -37,9 +37,16 @@ def check_episodes(ep: dict, n: int, cfg: ModelConfig | None = None) -> None:
     if bool((ids < 0).any()) or not bool(torch.isfinite(images).all()):
         raise WireError("negative image ids or non-finite pixels")
     if cfg is not None:
-        if (C, H, W) != (cfg.channels, cfg.image_height, cfg.image_width) or f != cfg.window:
-            raise WireError(f"images {(C, H, W)} / window {f}, the network takes "
-                            f"{(cfg.channels, cfg.image_height, cfg.image_width)} / {cfg.window}")
+        fits_network(ep, cfg)
+
+
+def fits_network(ep: dict, cfg: ModelConfig) -> None:
+    """The network part of check_episodes: images and window the network takes; else WireError.
+    An agent that had no weights when the payload arrived checks this part alone before running it."""
+    (C, H, W), f = ep["images"].shape[1:], ep["window"]
+    if (C, H, W) != (cfg.channels, cfg.image_height, cfg.image_width) or f != cfg.window:
+        raise WireError(f"images {(C, H, W)} / window {f}, the network takes "
+                        f"{(cfg.channels, cfg.image_height, cfg.image_width)} / {cfg.window}")
 
 
 class WeightsCheck:

@@ -92,6 +92,20 @@ class SwarmConfig(DictConfig):
     def validate(self) -> "SwarmConfig":
         """Every option within what it allows, else a one-line ConfigError naming the flag."""
         check_fields(self)
+        self.check_bus()
+        spec = self.fault_spec()
+        if self.msg_wait >= self.step_timeout:
+            raise ConfigError(f"--msg-wait {self.msg_wait:g}: must be below --step-timeout {self.step_timeout:g}")
+        if self.round_wait >= self.step_timeout:
+            raise ConfigError(f"--round-wait {self.round_wait:g}: must be below --step-timeout {self.step_timeout:g}")
+        if spec.drop > 0 and not (self.robust and self.msg_wait > 0):
+            raise ConfigError(f"--faults {self.faults}: dropping payloads needs --robust consensus and a --msg-wait "
+                              "(plain consensus waits for every payload)")
+        return self
+
+    def check_bus(self) -> "SwarmConfig":
+        """--run, --hub, --zenoh-config and --tls: what every process of a run needs to reach it, `maic watch`
+        included (a one-line ConfigError naming the flag; in secure mode the default hub becomes tls/)."""
         try:
             keys.check_run(self.run)
         except ValueError:
@@ -102,14 +116,6 @@ class SwarmConfig(DictConfig):
             raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file; give a Zenoh JSON5 config file")
         if self.tls:
             self._check_tls()
-        spec = self.fault_spec()
-        if self.msg_wait >= self.step_timeout:
-            raise ConfigError(f"--msg-wait {self.msg_wait:g}: must be below --step-timeout {self.step_timeout:g}")
-        if self.round_wait >= self.step_timeout:
-            raise ConfigError(f"--round-wait {self.round_wait:g}: must be below --step-timeout {self.step_timeout:g}")
-        if spec.drop > 0 and not (self.robust and self.msg_wait > 0):
-            raise ConfigError(f"--faults {self.faults}: dropping payloads needs --robust consensus and a --msg-wait "
-                              "(plain consensus waits for every payload)")
         return self
 
     def fault_spec(self) -> FaultSpec:

@@ -17,12 +17,12 @@ import argparse
 import json
 import os
 import re
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
+
+from swarm_eval import swarm_eval
 
 import torch
 
@@ -33,22 +33,14 @@ GRAPHS = ("directed-ring", "complete")
 
 
 def swarm_row(model: str, graph: str, images: int, extra: list[str]) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        summary = Path(tmp) / "summary.json"
-        cmd = [sys.executable, "-m", "deploy.cli", "swarm", "--eval", model, "--agents", "4", "--graph", graph,
-               "--test-subset", str(images), "--summary", str(summary), *extra]
-        t0 = time.monotonic()
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
-        if out.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)}: exit {out.returncode}\n{out.stderr[-3000:]}")
-        fig = json.loads(summary.read_text())
-    lost = [tuple(map(int, m)) for m in re.findall(r"(\d+) step messages \(replaced by \w+\), (\d+) consensus payloads", out.stderr)]
-    dropped = [int(m) for m in re.findall(r"faults \S+: dropped (\d+)", out.stderr)]
+    fig, log = swarm_eval(model, 4, graph, images, *extra)
+    lost = [tuple(map(int, m)) for m in re.findall(r"(\d+) step messages \(replaced by \w+\), (\d+) consensus payloads", log)]
+    dropped = [int(m) for m in re.findall(r"faults \S+: dropped (\d+)", log)]
     return {"graph": graph, "args": " ".join(extra), "accuracy": fig["accuracy"], "disagreements": fig["disagreements"],
             "agreement": 1 - fig["disagreements"] / fig["episodes"], "failed_batches": fig["failed_batches"],
             "consensus_rounds": fig["consensus_rounds"], "episodes_per_s": fig["episodes_per_s"],
             "lost_step_messages": sum(a for a, _ in lost), "lost_consensus_payloads": sum(b for _, b in lost),
-            "injected_drops": sum(dropped), "seconds": time.monotonic() - t0}
+            "injected_drops": sum(dropped), "seconds": fig["wall_s"]}
 
 
 def consensus_row(graph_name: str, drop: float, msg_wait: float, seed: int) -> dict:

@@ -29,30 +29,23 @@ import tempfile
 import time
 from pathlib import Path
 
+from swarm_eval import swarm_eval
+
 ROOT = Path(__file__).resolve().parents[1]
 FIELDS = ("episodes_per_s", "median_episodes_per_s", "step_ms", "median_step_ms", "exchange_ms", "median_exchange_ms",
           "consensus_ms")
 
 
-def swarm_run(secure: bool, agents: int, graph: str, images: int, episodes: int, out: Path, k: int) -> dict:
-    summary = out / f"{'secure' if secure else 'plain'}_{agents}_{episodes}_{k}.json"
-    cmd = [sys.executable, "-m", "deploy.cli", "swarm", "--eval", "mnist-f4t7", "--agents", str(agents), "--graph", graph,
-           "--test-subset", str(images), "--episodes", str(episodes), "--summary", str(summary), "--threads", "1"]
-    cmd += ["--secure"] if secure else []
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
-    fig = json.loads(summary.read_text())
-    fig["wall_s"] = time.perf_counter() - t0
-    return fig
+def swarm_run(secure: bool, agents: int, graph: str, images: int, episodes: int) -> dict:
+    return swarm_eval("mnist-f4t7", agents, graph, images, "--episodes", str(episodes), "--threads", "1",
+                      *(["--secure"] if secure else []))[0]
 
 
-def measure(agents: int, graph: str, images: int, episodes: int, repeat: int, out: Path) -> dict:
+def measure(agents: int, graph: str, images: int, episodes: int, repeat: int) -> dict:
     runs: dict[str, list[dict]] = {"plain": [], "secure": []}
     for k in range(repeat):
         for mode in ("plain", "secure"):  # interleaved
-            runs[mode].append(swarm_run(mode == "secure", agents, graph, images, episodes, out, k))
+            runs[mode].append(swarm_run(mode == "secure", agents, graph, images, episodes))
     row = {"agents": agents, "graph": graph, "images": images, "episodes_per_msg": episodes, "repeat": repeat}
     for mode, figs in runs.items():
         for f in FIELDS + ("wall_s",):
@@ -175,8 +168,8 @@ def main() -> int:
         ping = {path: statistics.median(r["median_ms"] for r in pings if r["path"] == path) for path in PATHS}
         print(f"ping-pong medians (ms): {ping}", file=sys.stderr, flush=True)
         for n in (int(a) for a in args.agents.split(",") if a):
-            rows.append(measure(n, args.graph, args.images, 64, args.repeat, Path(tmp)))
-            rows.append(measure(n, args.graph, args.latency_images, 1, args.repeat, Path(tmp)))
+            rows.append(measure(n, args.graph, args.images, 64, args.repeat))
+            rows.append(measure(n, args.graph, args.latency_images, 1, args.repeat))
             print(table(rows[-2:]).splitlines()[-2:], file=sys.stderr, flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"command": " ".join(["python", "benchmarks/secure_cost.py"] + sys.argv[1:]),

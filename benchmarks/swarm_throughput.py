@@ -24,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from swarm_eval import swarm_eval
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # tests/: consensus_reference, the all-nodes consensus
 
@@ -43,17 +45,8 @@ def make_checkpoint(path: Path, agents: int) -> Path:
                                   "weights_version": 0})
 
 
-def swarm_run(ckpt: Path, agents: int, graph: str, images: int, episodes: int, out: Path) -> dict:
-    summary = out / f"swarm_{graph}_{agents}_{episodes}.json"
-    cmd = [sys.executable, "-m", "deploy.cli", "swarm", "--eval", str(ckpt), "--agents", str(agents), "--graph", graph,
-           "--test-subset", str(images), "--episodes", str(episodes), "--summary", str(summary), "--threads", "1"]
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
-    fig = json.loads(summary.read_text())
-    fig["wall_s"] = time.perf_counter() - t0
-    return fig
+def swarm_run(ckpt: Path, agents: int, graph: str, images: int, episodes: int) -> dict:
+    return swarm_eval(ckpt, agents, graph, images, "--episodes", str(episodes), "--threads", "1")[0]
 
 
 def vectorized(ckpt: Path, agents: int, graph: str, images: int, episodes: int, tol: float = 1e-6) -> dict:
@@ -235,7 +228,7 @@ def main() -> None:
     started = time.perf_counter()
     for graph in args.graphs.split(","):
         for n in (int(a) for a in args.agents.split(",")):
-            fig = swarm_run(ckpt, n, graph, args.images, args.episodes, tmp)
+            fig = swarm_run(ckpt, n, graph, args.images, args.episodes)
             vec = vectorized(ckpt, n, graph, args.images, args.episodes)
             row = {"graph": graph, "agents": n, "episodes_per_msg": args.episodes, "swarm_eps": fig["episodes_per_s"],
                    "vectorized_eps": vec["episodes_per_s"], "ratio": vec["episodes_per_s"] / fig["episodes_per_s"],
@@ -246,7 +239,7 @@ def main() -> None:
                    "random_q_rounds": consensus_rounds(n, graph), "wall_s": fig["wall_s"]}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    latency = swarm_run(ckpt, 2, "complete", 256, 1, tmp)
+    latency = swarm_run(ckpt, 2, "complete", 256, 1)
     ping1 = pingpong(1)
     ping64 = pingpong(args.episodes)
     compute = {"1": step_compute_ms(1), str(args.episodes): step_compute_ms(args.episodes)}

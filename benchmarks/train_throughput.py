@@ -33,15 +33,23 @@ OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_
            "conv1", "conv2", "reward", "threads", "device", "seed")
 
 
-def peak_matmul_flops(size: int = 2048, reps: int = 10) -> float:
-    a, b = torch.rand(size, size), torch.rand(size, size)
+def device_sync(device: str):
+    """What makes a timer see finished work: CUDA kernels run asynchronously."""
+    return torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+
+
+def peak_matmul_flops(size: int = 2048, reps: int = 10, device: str = "cpu") -> float:
+    a, b = torch.rand(size, size, device=device), torch.rand(size, size, device=device)
+    sync = device_sync(device)
     for _ in range(3):
         a @ b
     best = float("inf")
     for _ in range(3):
+        sync()
         t = time.perf_counter()
         for _ in range(reps):
             a @ b
+        sync()
         best = min(best, (time.perf_counter() - t) / reps)
     return 2 * size**3 / best
 
@@ -74,11 +82,14 @@ def maic_update(cfg, stage: int, group: Group = SINGLE):
     B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
     mine = group.share(B)
 
+    images, labels = fake.images.to(cfg.device), fake.labels.to(cfg.device)
+    moves = torch.Generator(device=cfg.device).manual_seed(1)  # the actions, drawn on the model's device as in training
+
     def update() -> None:
-        idx = torch.randint(0, len(fake), (B,), generator=gen)[mine]
-        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)[mine]
-        out = rollout(net, fake.images[idx], p0, run.mix, wcfg, policy, generator=gen)
-        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, fake.labels[idx], cfg.reward), cfg.baseline)
+        idx = torch.randint(0, len(fake), (B,), generator=gen)[mine].to(cfg.device)
+        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)[mine].to(cfg.device)
+        out = rollout(net, images[idx], p0, run.mix, wcfg, policy, generator=moves)
+        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels[idx], cfg.reward), cfg.baseline)
         opt.zero_grad(set_to_none=True)
         (loss * (len(idx) / B)).backward()
         group.sum_gradients(trained)
@@ -115,7 +126,8 @@ def measure(config: dict, stage: int, batches: int, repeats: int, out: dict) -> 
     torch.set_num_threads(max(1, cfg.threads))
     update = maic_update(cfg, stage, group)
     flops = flops_of(update) * group.size  # every process does its share
-    best = timed(update, batches, repeats, group.barrier)
+    sync = device_sync(cfg.device)
+    best = timed(update, batches, repeats, lambda: (sync(), group.barrier()))
     if group.main:
         out.update(images_per_s=round(cfg.batch_size / best, 1), ms_per_update=round(best * 1e3, 2),
                    model_gflop_per_update=round(flops / 1e9, 4), achieved_gflop_s=round(flops / best / 1e9, 2))
@@ -134,7 +146,7 @@ def main() -> None:
     cfg = config_from_args(args)
     threads = cfg.threads or torch.get_num_threads()
     cfg.threads = threads
-    peak = peak_matmul_flops()
+    peak = peak_matmul_flops(device=cfg.device)
     out = {
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "stride": cfg.stride or cfg.window,
         "horizon": cfg.horizon, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size, "conv": [cfg.conv1, cfg.conv2],

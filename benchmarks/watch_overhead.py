@@ -20,10 +20,11 @@ import resource
 import statistics
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
+
+from swarm_eval import swarm_eval
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT)]
@@ -122,7 +123,7 @@ def page(port: int, stop: threading.Event, counts: dict) -> None:
     asyncio.run(run())
 
 
-def one(condition: str, args, tmp: Path) -> dict:
+def one(condition: str, args) -> dict:
     from bus.session import free_port
 
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -141,14 +142,11 @@ def one(condition: str, args, tmp: Path) -> dict:
         watch.stdout.readline()  # the URL: the server is up
         reader = threading.Thread(target=page, args=(port, stop, counts), daemon=True)
         reader.start()
-    summary = tmp / f"{condition}.json"
     trace = 0 if condition == "plain" else args.trace
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     r1 = r0
     try:
-        subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--eval", args.model, "--agents", "2", "--graph", "complete",
-                        "--test-subset", str(args.images), "--hub", hub, "--trace", str(trace), "--summary", str(summary)],
-                       env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+        s, _ = swarm_eval(args.model, 2, "complete", args.images, "--hub", hub, "--trace", str(trace), env=env, timeout=600)
         r1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the swarm's processes (the supervisor waited for them)
     finally:
         stop.set()
@@ -163,7 +161,6 @@ def one(condition: str, args, tmp: Path) -> dict:
             close_session(sub_session)
     r2 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = lambda a, b: (b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime)  # noqa: E731
-    s = json.loads(summary.read_text())
     return {"condition": condition, "episodes_per_s": s["episodes_per_s"], "step_ms": s["step_ms"],
             "median_step_ms": s["median_step_ms"], "page_events": counts["events"],
             "swarm_cpu_s": cpu(r0, r1), "watch_cpu_s": cpu(r1, r2)}
@@ -184,15 +181,14 @@ def main() -> None:
     if args.loop_only:
         print(json.dumps({"payload_bytes": payload_sizes(args.trace), "step_loop": step_loop_cost(args.trace)}, indent=1))
         return
-    with tempfile.TemporaryDirectory() as tmp:
-        for r in range(args.repeats):
-            order = tuple(args.conditions.split(","))
-            for condition in order[r % len(order):] + order[: r % len(order)]:  # rotated: no condition always runs first
-                row = one(condition, args, Path(tmp))
-                rows.append(row)
-                print(f"repeat {r}: {condition:8s} {row['episodes_per_s']:7.1f} episodes/s, {row['step_ms']:.3f} ms/step, "
-                      f"swarm CPU {row['swarm_cpu_s']:.1f} s, watcher CPU {row['watch_cpu_s']:.1f} s, "
-                      f"{row['page_events']} events to the page, load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
+    for r in range(args.repeats):
+        order = tuple(args.conditions.split(","))
+        for condition in order[r % len(order):] + order[: r % len(order)]:  # rotated: no condition always runs first
+            row = one(condition, args)
+            rows.append(row)
+            print(f"repeat {r}: {condition:8s} {row['episodes_per_s']:7.1f} episodes/s, {row['step_ms']:.3f} ms/step, "
+                  f"swarm CPU {row['swarm_cpu_s']:.1f} s, watcher CPU {row['watch_cpu_s']:.1f} s, "
+                  f"{row['page_events']} events to the page, load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
     med = {c: {k: statistics.median(x[k] for x in rows if x["condition"] == c)
                for k in ("episodes_per_s", "step_ms", "swarm_cpu_s", "watch_cpu_s")} for c in args.conditions.split(",")}
     sizes = payload_sizes(args.trace)

@@ -12,13 +12,13 @@ from __future__ import annotations
 import shutil
 from dataclasses import replace
 from pathlib import Path
+from typing import Sequence
 
 import torch
 
 from agents.config import WorldConfig
 from agents.net import AgentNet
-from deploy.show import COLOURS, seen_mask
-from learner.evaluate import eval_setup
+from deploy.show import COLOURS, episodes, seen_mask
 from learner.rollout import rollout
 
 
@@ -39,8 +39,10 @@ def scores_per_step(net: AgentNet, images, poses0, mix, cfg: WorldConfig, action
 
 @torch.no_grad()
 def animate(net: AgentNet, images: torch.Tensor, labels: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig, agents: int,
-            path: str | Path, policy: str = "greedy", seed: int = 0, communicate: bool = True, fps: float = 2.0) -> Path:
-    """Write the animation of `images` (K, C, H, W) to `path` (.gif with Pillow, .mp4 with ffmpeg): one frame per step."""
+            paths: str | Path | Sequence[str | Path], policy: str = "greedy", seed: int = 0, communicate: bool = True,
+            fps: float = 2.0) -> list[Path]:
+    """Write the animation of `images` (K, C, H, W) to each of `paths` (.gif with Pillow, .mp4 with ffmpeg): one
+    frame per step, from one run of the episodes however many files are written."""
     # long because: one figure, three rows of panels and their per-frame update, kept together to read as one picture
     import matplotlib
 
@@ -49,15 +51,14 @@ def animate(net: AgentNet, images: torch.Tensor, labels: torch.Tensor, mix: torc
     from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
     from matplotlib.patches import Rectangle
 
-    path = Path(path)
-    mp4 = path.suffix.lower() == ".mp4"
-    if mp4 and shutil.which("ffmpeg") is None:
-        raise NoFFmpeg(f"{path}: an mp4 needs ffmpeg on PATH; write a .gif instead (--gif)")
+    paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
+    for path in paths:
+        if path.suffix.lower() == ".mp4" and shutil.which("ffmpeg") is None:
+            raise NoFFmpeg(f"{path}: an mp4 needs ffmpeg on PATH; write a .gif instead (--gif)")
     count, channels, H, W = images.shape
-    poses0, gen = eval_setup(cfg, images, agents, seed)
-    out = rollout(net, images, poses0[:, None], mix, cfg, policy, generator=gen, communicate=communicate)
+    out = episodes(net, images, mix, cfg, agents, policy, seed, communicate)
     poses, actions = out.poses[:, :, 0], out.actions  # (T, K, N, 2), (T−1, K, 1, N)
-    scores = scores_per_step(net, images, poses0, mix, cfg, actions, communicate)  # (T, K, N, M)
+    scores = scores_per_step(net, images, out.poses[0, :, 0], mix, cfg, actions, communicate)  # (T, K, N, M)
     pred = out.q_bar[:, 0].argmax(-1)
     T, f, M = cfg.horizon, cfg.window, scores.shape[-1]
     fig, axes = plt.subplots(3, count, figsize=(1.9 * count, 5.6), dpi=80, squeeze=False,
@@ -100,7 +101,8 @@ def animate(net: AgentNet, images: torch.Tensor, labels: torch.Tensor, mix: torc
     frame(0)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     anim = FuncAnimation(fig, frame, frames=T, blit=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(path), writer=FFMpegWriter(fps=fps) if mp4 else PillowWriter(fps=fps))
+    for path in paths:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        anim.save(str(path), writer=FFMpegWriter(fps=fps) if path.suffix.lower() == ".mp4" else PillowWriter(fps=fps))
     plt.close(fig)
-    return path
+    return paths

@@ -117,13 +117,18 @@ def train_process(config: dict, resume: bool) -> Path | None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from learner.distributed import launch, under_launcher
-    from learner.train import describe
+    from learner import checkpoint
+    from learner.train import describe, resumed
 
     cfg = config_from_args(args).validate()
     launched = under_launcher()  # torchrun started this process as one of several
     spawn = cfg.nproc > 1 and not launched
+    shown, note, last = cfg, "", Path(cfg.out) / "last.pt"
+    if args.resume and last.is_file():  # the run it continues, not the flags' defaults
+        state = checkpoint.load(last)
+        shown, note = resumed(cfg, state), f", resuming after epoch {state['epoch']}"
     if not launched or os.environ.get("RANK", "0") == "0":
-        print(f"maic train: {describe(cfg)}{f', {cfg.nproc} processes' if spawn else ''} -> {cfg.out}", file=sys.stderr)
+        print(f"maic train: {describe(shown)}{f', {cfg.nproc} processes' if spawn else ''}{note} -> {cfg.out}", file=sys.stderr)
     if spawn:
         launch(cfg.nproc, train_process, cfg.to_dict(), args.resume)
     else:
@@ -217,9 +222,9 @@ def _animate(args: argparse.Namespace) -> int:
             return 2
     net, cfg, test, mix = _load_for_eval(args)
     first, count = args.first, args.count
-    for out in (p for p in (args.gif, mp4) if p):
-        print(animate(net, test.images[first : first + count], test.labels[first : first + count], mix, cfg.world_config(),
-                      cfg.agents, out, args.policy, args.seed, cfg.communicate, args.fps))
+    for path in animate(net, test.images[first : first + count], test.labels[first : first + count], mix, cfg.world_config(),
+                        cfg.agents, [p for p in (args.gif, mp4) if p], args.policy, args.seed, cfg.communicate, args.fps):
+        print(path)
     return 0
 
 

@@ -168,11 +168,13 @@ def run(args: argparse.Namespace) -> int:
     """The swarm across hosts; the world's exit code. Logs: <work>/<name>.log."""
     work = Path(tempfile.mkdtemp(prefix="maic-netns-"))
     procs: dict[str, subprocess.Popen] = {}
+    host_of: dict[str, int] = {}
     try:
         with Hosts(1 + args.agents, args.prefix) as hosts:
             print(f"netns: hosts {', '.join(f'{n}={hosts.addr(k)}' for k, n in enumerate(hosts.names))}, "
                   f"{'secure' if args.secure else 'plain'}, logs in {work}", file=sys.stderr)
             for name, k, argv in commands(args, hosts, work):
+                host_of[name] = k
                 log = work / f"{name.replace(' ', '-')}.log"
                 with open(log, "w") as fh:
                     procs[name] = subprocess.Popen(hosts.argv(k, argv), stdout=fh, stderr=subprocess.STDOUT)
@@ -186,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
             for name in procs:
                 text = (work / f"{name.replace(' ', '-')}.log").read_text(errors="replace")
                 if rc != 0 or args.verbose:
-                    print(f"--- {name} on {hosts.names[0 if name in ('world', 'learner') else int(name.split()[1]) + 1]}\n"
+                    print(f"--- {name} on {hosts.names[host_of[name]]}\n"
                           f"{text}", file=sys.stderr)
             return rc
     finally:

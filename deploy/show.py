@@ -9,7 +9,7 @@ import torch
 from agents.config import WorldConfig
 from agents.net import AgentNet
 from learner.evaluate import eval_setup
-from learner.rollout import rollout
+from learner.rollout import Rollout, rollout
 
 COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:cyan", "tab:pink", "tab:olive")
 
@@ -23,6 +23,14 @@ def seen_mask(poses: torch.Tensor, height: int, width: int, window: int) -> torc
 
 
 @torch.no_grad()
+@torch.no_grad()
+def episodes(net: AgentNet, images: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig, agents: int, policy: str = "greedy",
+             seed: int = 0, communicate: bool = True) -> Rollout:
+    """The episodes `maic show` draws and `maic show --gif` animates: `maic eval`'s poses and seed, one rollout each."""
+    poses0, gen = eval_setup(cfg, images, agents, seed)
+    return rollout(net, images, poses0[:, None], mix, cfg, policy, generator=gen, communicate=communicate)
+
+
 def show(
     net: AgentNet,
     images: torch.Tensor,
@@ -42,8 +50,7 @@ def show(
     from matplotlib.patches import Rectangle
 
     count, channels, H, W = images.shape
-    poses0, gen = eval_setup(cfg, images, agents, seed)
-    out = rollout(net, images, poses0[:, None], mix, cfg, policy, generator=gen, communicate=communicate)
+    out = episodes(net, images, mix, cfg, agents, policy, seed, communicate)
     pred = out.q_bar[:, 0].argmax(-1)
     poses = out.poses[:, :, 0]  # (T, count, N, 2)
     f = cfg.window

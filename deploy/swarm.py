@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from agents.graph import Graph
 from agents.lifecycle import Shutdown, install
 from agents.swarm_config import SwarmConfig
 from bus import keys
@@ -152,11 +153,12 @@ def shutdown(children: list[Child]) -> None:
             c.proc.wait()
 
 
-def launch(plan: SwarmPlan, watch_port: int = -1) -> int:
-    """Host the hub, run the swarm (and `maic watch` on `watch_port` unless it is −1), return its exit code."""
+def launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -> int:
+    """Host the hub, run the swarm (and `maic watch` on `watch_port` unless it is −1), return its exit code.
+    `graph`: the plan's, where the caller has loaded it already (secure mode's access control needs it)."""
     install()
     try:
-        return _launch(plan, watch_port)
+        return _launch(plan, watch_port, graph)
     except Shutdown:  # Ctrl-C before the children were started
         return 130
 
@@ -173,18 +175,17 @@ def watcher(swarm: SwarmConfig, port: int) -> Child:
     return child
 
 
-def _launch(plan: SwarmPlan, watch_port: int = -1) -> int:
+def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -> int:
     swarm = plan.swarm
     session = None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"
     elif swarm.tls:  # secure mode: a router hub over mutual TLS, the graph its access control
-        from agents.graph import load_graph
         from deploy.hub import open_secure_hub
 
         if swarm.hub == "auto":
             swarm.hub = f"tls/127.0.0.1:{free_port()}"
-        session = open_secure_hub(swarm, load_graph(plan.train.graph, plan.train.agents, need_strong=plan.train.agents > 1))
+        session = open_secure_hub(swarm, graph or plan.train.load_graph())
         where = f"secure hub {swarm.hub}"
     else:
         if swarm.hub == "auto":

@@ -138,12 +138,6 @@ def plan_of(args: argparse.Namespace, needs_mode: bool = True):
     return plan
 
 
-def _graph(cfg: TrainConfig):
-    from agents.graph import load_graph
-
-    return load_graph(cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
-
-
 def exit_now(rc: int) -> None:
     """Leave without the interpreter's teardown: with torch loaded it takes seconds (3.7 s measured
     here) after everything is already closed and written; sessions are closed, files flushed."""
@@ -169,7 +163,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
 
     setup_logging("swarm")
     plan = plan_of(args)
-    _graph(plan.train)  # refuse a bad graph before anything starts
+    graph = plan.train.load_graph()  # refuse a bad graph before anything starts
     if args.secure and plan.swarm.zenoh_config:
         raise ConfigError(f"--secure with --zenoh-config {plan.swarm.zenoh_config}: choose one (--secure builds the sessions itself)")
     if not 0 <= args.watch_port <= 65535:
@@ -181,7 +175,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         keys_dir = plan.swarm.tls = tempfile.mkdtemp(prefix="maic-keys-")
         make_keys(keys_dir, plan.train.agents)
     try:
-        rc = launch(plan, args.watch_port if args.watch else -1)
+        rc = launch(plan, args.watch_port if args.watch else -1, graph)
     finally:
         if keys_dir:
             shutil.rmtree(keys_dir, ignore_errors=True)
@@ -195,7 +189,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     _process(f"agent {args.id}", args)
     plan = plan_of(args, needs_mode=False)
     try:
-        rc = AgentNode(args.id, _graph(plan.train), plan.swarm, threads=plan.train.threads).serve()
+        rc = AgentNode(args.id, plan.train.load_graph(), plan.swarm, threads=plan.train.threads).serve()
     except Shutdown as exc:
         rc = 128 + exc.signum
     exit_now(rc)
@@ -205,7 +199,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
     from deploy.hub import graph_rules, serve
 
     plan = plan_of(args, needs_mode=False)
-    graph = _graph(plan.train)
+    graph = plan.train.load_graph()
     if args.print_acl:
         print(json.dumps(graph_rules(plan.swarm, graph), indent=1))
         return 0
@@ -222,7 +216,7 @@ def cmd_learner(args: argparse.Namespace) -> int:
     _process("learner", args)
     plan = plan_of(args)
     cfg, swarm = plan.train, plan.swarm
-    graph = _graph(cfg)
+    graph = cfg.load_graph()
     try:
         if plan.mode == "eval":
             node = LearnerNode.serving(Path(plan.checkpoint), swarm, graph)
@@ -266,7 +260,7 @@ def _world(args: argparse.Namespace) -> int:
     _process("world", args)
     plan = plan_of(args)
     cfg, swarm, evaluating = plan.train, plan.swarm, plan.mode == "eval"
-    graph = _graph(cfg)
+    graph = cfg.load_graph()
     test = load_configured(cfg, False).subset(cfg.test_subset)
     train_set = None if evaluating else load_configured(cfg, True).subset(cfg.train_subset)
     wcfg = cfg.world_config()

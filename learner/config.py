@@ -12,9 +12,13 @@ from pathlib import Path
 
 from agents.config import DictConfig, ModelConfig, WorldConfig
 from agents.data import DATASETS, FILE_SOURCES
+from agents.graph import Graph, load_graph
 from agents.swarm_config import ConfigError, check_fields
 from agents.world import LAYOUTS, parse_layout
 from learner.loss import REWARDS
+
+LR_SCHEDULES = ("constant", "cosine")
+POLICY_TRAINS = ("decision", "all")
 
 
 @dataclass
@@ -42,6 +46,8 @@ class TrainConfig(DictConfig):
     batch_size: int = field(default=64, metadata={"help": "images per update", "group": "training", "min": 1})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate, stage 1", "group": "training", "above": 0})
     lr_policy: float = field(default=1e-3, metadata={"help": "Adam learning rate, stage 2", "group": "training", "above": 0})
+    lr_schedule: str = field(default="constant", metadata={"help": "learning rate over each stage's epochs: constant, or cosine (from --lr/--lr-policy at a stage's first epoch towards 0, set at each epoch's start)", "group": "training", "choices": LR_SCHEDULES})
+    policy_trains: str = field(default="decision", metadata={"help": "what stage 2 trains: decision (the decision LSTM and the policy, the paper's) or all (every module, on the policy's own trajectories)", "group": "training", "choices": POLICY_TRAINS})
     reward: str = field(default="l2", metadata={"help": "reward: l2 (the paper's), l2-softmax or ce", "group": "training", "choices": REWARDS})
     baseline: bool = field(default=False, metadata={"help": "subtract the per-image mean reward over rollouts", "group": "training"})
     seed: int = field(default=0, metadata={"help": "seed of every random choice", "group": "training", "min": 0})
@@ -96,6 +102,11 @@ class TrainConfig(DictConfig):
     @property
     def epochs(self) -> int:
         return self.epochs_walk + self.epochs_policy
+
+    def load_graph(self, agents: int = 0) -> Graph:
+        """The run's graph on `agents` (default --agents) agents; strongly connected unless N = 1."""
+        n = agents or self.agents
+        return load_graph(self.graph, n, need_strong=n > 1)
 
     def world_config(self) -> WorldConfig:
         return WorldConfig(window=self.window, stride=self.stride, horizon=self.horizon, layout=self.layout)

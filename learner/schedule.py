@@ -8,6 +8,7 @@ so `--resume` continues exactly as an uninterrupted run, and a swarm trains on t
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -39,6 +40,18 @@ def epoch_order(cfg: TrainConfig, epoch: int, count: int) -> torch.Tensor:
 def stage_of(cfg: TrainConfig, epoch: int) -> int:
     """Stage (1 random walks, 2 policy) of 0-based epoch `epoch`."""
     return 1 if epoch < cfg.epochs_walk else 2
+
+
+def learning_rate(cfg: TrainConfig, epoch: int) -> float:
+    """Adam's learning rate in 0-based epoch `epoch`: its stage's --lr / --lr-policy, decayed per
+    epoch by --lr-schedule. Per epoch, not per update, so the swarm's learner (which sees epochs,
+    not the epoch's length) sets the very same rates as the vectorized trainer."""
+    stage = stage_of(cfg, epoch)
+    base = cfg.lr if stage == 1 else cfg.lr_policy
+    if cfg.lr_schedule == "constant":
+        return base
+    first, count = (0, cfg.epochs_walk) if stage == 1 else (cfg.epochs_walk, cfg.epochs_policy)
+    return base * 0.5 * (1.0 + math.cos(math.pi * (epoch - first) / max(count, 1)))
 
 
 def policy_of(stage: int) -> str:

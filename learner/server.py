@@ -33,11 +33,12 @@ from learner import checkpoint, metrics, replay
 from learner.config import TrainConfig
 from learner.schedule import stage_of
 from learner.tensorboard import open_writer
-from learner.train import make_optimizer
+from learner.train import make_optimizer, set_learning_rate
 
 log = logging.getLogger("maic.learner")
 
 UPDATES = "learner_updates.jsonl"  # one row per update: batch, version, loss, reward, gaps, staleness
+PARTS = ("ep", "traj", "took", "ok")  # mailbox keys (kind, batch, ...) of one batch's parts
 INCOMPLETE_GRACE = 5.0  # seconds a batch the world finished may stay incomplete here before it is skipped
 
 
@@ -145,7 +146,7 @@ class LearnerNode(BusNode):
         if not 0 <= msg["sender"] < self.n:
             raise wire.WireError(f"trajectory from agent {msg['sender']} of a {self.n}-agent swarm")
         self._not_old(msg, "trajectory")
-        if isinstance(self.box.get(("traj", msg["batch"], msg["sender"])), dict):  # _pick took one: the key holds it
+        if self.box.get(("took", msg["batch"], msg["sender"])) is not None:  # _pick took one already
             raise wire.WireError(f"a trajectory of agent {msg['sender']} for batch {msg['batch']} after one was taken")
         if self.box.append(("traj", msg["batch"], msg["sender"]), msg):  # candidates: the first that fits is taken
             raise wire.WireError(f"more than 16 trajectories of agent {msg['sender']} for batch {msg['batch']}")
@@ -156,7 +157,7 @@ class LearnerNode(BusNode):
             self.box.put(("ok", msg["batch"]), (msg, time.monotonic()))
         else:
             b = msg["batch"]
-            self.box.discard(lambda k: k[0] in ("ep", "traj") and k[1] == b)
+            self.box.discard(lambda k: k[0] in PARTS and k[1] == b)
 
     def on_alive(self, who: tuple[str, int], alive: bool) -> None:
         if who == ("world", 0) and not alive:
@@ -233,35 +234,38 @@ class LearnerNode(BusNode):
         return b
 
     def _pick(self, items: dict, b: int, i: int) -> bool:
-        """Agent i's trajectory of batch b: the first candidate that fits the batch (the others are dropped)."""
-        parts = items.get(("traj", b, i))
-        if not isinstance(parts, list):
-            return parts is not None
+        """Agent i's trajectory of batch b: the first candidate ("traj", a list) that fits the batch, kept
+        under ("took", b, i); the other candidates are dropped (counted)."""
+        if ("took", b, i) in items:
+            return True
+        parts = items.pop(("traj", b, i), [])
         ep = items[("ep", b)]
         good = next((p for p in parts if not trajectory_fits(p, ep, self.net.cfg)), None)
         for p in parts:
             if p is not good:
                 self.drops.drop("trajectory", f"agent {i} batch {b}: {trajectory_fits(p, ep, self.net.cfg)}")
         if good is None:
-            del items[("traj", b, i)]
             return False
-        items[("traj", b, i)] = good
+        items[("took", b, i)] = good
         return True
 
     def _skip(self, b: int) -> None:
         missing = ["episodes"] if self.box.get(("ep", b)) is None else []
-        missing += [f"agent {i}'s trajectory" for i in range(self.n) if self.box.get(("traj", b, i)) is None]
+        missing += [f"agent {i}'s trajectory" for i in range(self.n)
+                    if self.box.get(("took", b, i)) is None and self.box.get(("traj", b, i)) is None]
         note = f"batch {b} skipped: {', '.join(missing)} never arrived"
         log.warning("learner: %s", note)
-        self.box.discard(lambda k: k[0] in ("ep", "traj", "ok") and k[1] == b)
+        self.box.discard(lambda k: k[0] in PARTS and k[1] == b)
         self.last_batch, self._floor = max(self.last_batch, b), max(self._floor, b)
         self._broadcast(note)
 
     def _update(self, b: int) -> None:
         ep = self.box.pop(("ep", b))
-        parts = [self.box.pop(("traj", b, i)) for i in range(self.n)]
+        parts = [self.box.pop(("took", b, i)) for i in range(self.n)]
         outcome, _ = self.box.pop(("ok", b))
-        self.box.discard(lambda k: k[0] in ("ep", "traj", "ok") and k[1] < b)
+        for key, late in self.box.take(lambda k: k[0] in PARTS and k[1] <= b):  # older batches, late copies of b
+            for _ in late if key[0] == "traj" else ():
+                self.drops.drop("trajectory", f"agent {key[2]} batch {key[1]}: after the batch was applied")
         self._floor = max(self._floor, b)
         try:
             traj = replay.join(b, ep["image_ids"], ep["images"], outcome["labels"], ep["poses0"], parts,
@@ -280,6 +284,7 @@ class LearnerNode(BusNode):
             self.stage = ep["stage"]
             self.opt = make_optimizer(self.net, self.stage, self.cfg)
             log.info("learner: stage %d", self.stage)
+        set_learning_rate(self.opt, self.cfg, ep["epoch"])
         wcfg = WorldConfig(window=ep["window"], stride=ep["stride"], horizon=ep["horizon"], layout=self.cfg.layout)
         self.net.train()
         rep = replay.replay(self.net, traj, self.mix, wcfg, self.cfg.reward, self.cfg.baseline, ep["communicate"])

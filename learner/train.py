@@ -16,7 +16,7 @@ import torch
 from tqdm import tqdm
 
 from agents.data import ImageSet, load_configured
-from agents.graph import BUILTINS, Graph, is_builtin, load_graph
+from agents.graph import BUILTINS, Graph, is_builtin
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
 from learner.config import TrainConfig
@@ -24,7 +24,7 @@ from learner.distributed import SINGLE, Group, from_environment
 from learner.evaluate import EVAL_POLICIES, evaluate
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import rollout, uniform_actions
-from learner.schedule import epoch_batches, epoch_generator, stage_of
+from learner.schedule import epoch_batches, epoch_generator, learning_rate, stage_of
 from learner.tensorboard import Writer, open_writer
 
 
@@ -44,8 +44,7 @@ class Run:
         if agents == self.cfg.agents:
             return self.mix
         if agents not in self.mixes:
-            graph = load_graph(self.cfg.graph, agents, need_strong=agents > 1)
-            self.mixes[agents] = graph.mix_matrix().to(self.cfg.device)
+            self.mixes[agents] = self.cfg.load_graph(agents).mix_matrix().to(self.cfg.device)
         return self.mixes[agents]
 
 
@@ -57,7 +56,7 @@ def set_threads(threads: int) -> None:
 def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: ImageSet | None = None) -> Run:
     """Data, graph and a freshly initialised network (seeded) for `cfg`."""
     set_threads(cfg.threads)
-    graph = load_graph(cfg.graph, cfg.agents, need_strong=cfg.agents > 1)
+    graph = cfg.load_graph()
     if cfg.agents_min and not is_builtin(cfg.graph):
         raise ValueError(f"--agents-min needs a built-in graph (one of {', '.join(sorted(BUILTINS))}); "
                          f"the graph file {cfg.graph} has a fixed number of agents")
@@ -73,12 +72,20 @@ def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: Image
 
 
 def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.Optimizer:
-    """Adam over the stage's modules; the others are frozen (requires_grad off)."""
-    trained = PERCEPTION_MODULES if stage == 1 else DECISION_MODULES
-    for name in PERCEPTION_MODULES + DECISION_MODULES:
+    """Adam over the stage's modules; the others are frozen (requires_grad off). Stage 2 trains
+    the decision modules alone, or every module with --policy-trains all."""
+    everything = PERCEPTION_MODULES + DECISION_MODULES
+    trained = PERCEPTION_MODULES if stage == 1 else everything if cfg.policy_trains == "all" else DECISION_MODULES
+    for name in everything:
         getattr(net, name).requires_grad_(name in trained)
     # fused: one kernel for all parameters instead of a dozen small ops per tensor (5% of an update)
     return torch.optim.Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy, fused=True)
+
+
+def set_learning_rate(opt: torch.optim.Optimizer, cfg: TrainConfig, epoch: int) -> None:
+    """--lr-schedule: the rate of 0-based epoch `epoch` into every parameter group."""
+    for group in opt.param_groups:
+        group["lr"] = learning_rate(cfg, epoch)
 
 
 def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True, tb: Writer | None = None) -> dict[str, float]:
@@ -161,6 +168,16 @@ def evaluate_all(run: Run, policies: tuple[str, ...] = EVAL_POLICIES) -> dict[st
     return out
 
 
+def resumed(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
+    """The config a --resume of checkpoint `state` trains with: the run's identity comes from the
+    checkpoint; only the epoch counts may grow, and the bookkeeping (output, threads, ...) is `cfg`'s."""
+    saved = TrainConfig.from_dict(state["config"])
+    saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
+    saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
+    saved.tensorboard, saved.nproc = cfg.tensorboard, cfg.nproc
+    return saved
+
+
 def train(
     cfg: TrainConfig,
     resume: bool = False,
@@ -184,12 +201,7 @@ def train(
     state = None
     if resume:
         state = checkpoint.load(last)
-        saved = TrainConfig.from_dict(state["config"])
-        # the run's identity comes from the checkpoint; only the epoch counts may grow
-        saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
-        saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
-        saved.tensorboard, saved.nproc = cfg.tensorboard, cfg.nproc
-        cfg = saved
+        cfg = resumed(cfg, state)
         start_epoch = int(state["epoch"])
     elif log.exists() and main:
         log.unlink()
@@ -209,7 +221,8 @@ def train(
         stage = stage_of(cfg, epoch)
         if epoch > start_epoch and stage != stage_of(cfg, epoch - 1):
             opt = make_optimizer(run.net, stage, cfg)
-        row: dict[str, Any] = {"epoch": epoch + 1, "stage": stage, "processes": group.size}
+        set_learning_rate(opt, cfg, epoch)
+        row: dict[str, Any] = {"epoch": epoch + 1, "stage": stage, "processes": group.size, "lr": learning_rate(cfg, epoch)}
         row.update(train_epoch(run, opt, epoch, cfg.progress, tb))
         if not main:
             continue

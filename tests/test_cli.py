@@ -59,6 +59,23 @@ def test_train_prints_the_checkpoint_and_writes_metrics_and_figure(trained):
     assert data["config"]["train_subset"] == 128 and data["config"]["hidden"] == 16
 
 
+def test_resume_announces_the_run_it_continues(trained, mnist_dir, tmp_path):
+    """`maic train --resume` names the checkpoint's settings (here N_r=2), not the flags' defaults (N_r=30)."""
+    import shutil
+
+    out, _, _ = trained
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    cap = _Capture()
+    with cap:
+        rc = main(["train", "--resume", "--epochs-walk", "1", "--epochs-policy", "2", "--test-subset", "100", "--no-progress",
+                   "--data-dir", str(mnist_dir), "--no-download", "--out", str(copy)])
+    assert rc == 0, cap.err
+    first = cap.err.splitlines()[0]
+    assert "N_r=2" in first and "resuming after epoch 2" in first, first
+    assert [json.loads(line)["epoch"] for line in (copy / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
+
+
 def test_eval_writes_one_prediction_per_test_image(trained, mnist_dir, mnist_test, tmp_path, capsys):
     out, _, _ = trained
     csv_path = tmp_path / "sub" / "pred.csv"

@@ -209,8 +209,12 @@ def test_the_learner_drops_replays_of_applied_batches_and_takes_the_trajectory_t
     for part in (bad, _traj(0, 4, B * R, T, poses0), _traj(1, 4, B * R, T, poses0, policy="greedy")):
         node._on_trajectory(part)
     items = {k: node.box.get(k) for k in node.box.keys()}
-    assert node._pick(items, 4, 0) and tuple(items[("traj", 4, 0)]["q"].shape) == (B * R, 10)  # the one that fits
+    assert node._pick(items, 4, 0) and tuple(items[("took", 4, 0)]["q"].shape) == (B * R, 10)  # the one that fits
+    assert ("traj", 4, 0) not in items  # the candidates are gone, the one taken is kept apart
     assert not node._pick(items, 4, 1) and node.drops.counts["trajectory"] == 2  # a wrong q, a wrong policy
+    node.box.put(("took", 4, 0), items[("took", 4, 0)])
+    with pytest.raises(WireError, match="after one was taken"):  # a late copy of a trajectory already taken
+        node._on_trajectory(_traj(0, 4, B * R, T, poses0))
     node._floor = 4  # batch 4 applied: its replays are dropped, whatever they carry
     for handler, msg in ((node._on_episodes, {**ep, "batch": 3}), (node._on_trajectory, _traj(1, 4, B * R, T, poses0)),
                          (node._on_outcome, {"batch": 2, "ok": True})):

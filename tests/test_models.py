@@ -68,29 +68,27 @@ def test_installed_share_folder(tmp_path, monkeypatch):
     assert resolve_model("wheel-model") == prefix / "share" / "maic" / "models" / "wheel-model.pt"
 
 
-SHIPPED = models.REPO_MODELS / "mnist-f4t7.pt"
+# (name, (N, f, T), the bound on the fixture's first 2,000 test images): the model card's figures
+# (models/README.md) are on all 10,000, which are a little easier or harder, so the bounds are lower
+SHIPPED = [("mnist-f4t7", (2, 4, 7), 0.93), ("mnist-f8t9n3", (3, 8, 9), 0.975)]
 
 
-@pytest.mark.skipif(not SHIPPED.is_file(), reason="models/mnist-f4t7.pt not in this checkout")
-def test_shipped_checkpoint_loads_and_classifies(mnist_test):
-    """The shipped model loads by name with load_model and classifies MNIST well above chance.
-
-    The model card's figure (≥ 95% on all 10,000 test images, greedy) is checked on the fixture's
-    first 2,000 images, which are a little easier or harder, so the bound here is 93%.
-    """
+@pytest.mark.parametrize("name,task,bound", SHIPPED)
+def test_shipped_checkpoint_loads_and_classifies(name, task, bound, mnist_test):
+    """Each shipped model loads by name with load_model and classifies MNIST as its card says."""
     from agents.graph import load_graph
     from learner.config import TrainConfig
     from learner.evaluate import evaluate
 
-    path = resolve_model("mnist-f4t7")
-    assert path == SHIPPED
+    path = resolve_model(name)
+    assert path == models.REPO_MODELS / f"{name}.pt"
     net, data = load_model(path)
     assert set(data) >= {"format", "version", "config", "model_config", "model"}
     assert "optimizer" not in data  # stripped: the shipped file is for inference
     cfg = TrainConfig.from_dict(data["config"])
-    assert (cfg.agents, cfg.window, cfg.horizon) == (2, 4, 7)
+    assert (cfg.agents, cfg.window, cfg.horizon) == task
     assert path.stat().st_size < 1_000_000
     torch.manual_seed(0)
     mix = load_graph(cfg.graph, cfg.agents).mix_matrix()
     result = evaluate(net, mnist_test.images, mnist_test.labels, mix, cfg.world_config(), cfg.agents)
-    assert result.accuracy >= 0.93, result.accuracy
+    assert result.accuracy >= bound, result.accuracy

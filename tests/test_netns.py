@@ -36,17 +36,11 @@ def prefix(available):
 @pytest.fixture(scope="module")
 def expected(mnist_dir, available):
     from agents.data import load_dataset
-    from agents.graph import load_graph
-    from learner.checkpoint import load_model
-    from learner.config import TrainConfig
-    from learner.evaluate import evaluate
     from learner.models import resolve_model
+    from test_swarm import vectorized
 
     test = load_dataset("mnist", False, mnist_dir, download=False)
-    net, data = load_model(resolve_model("mnist-f4t7"))
-    cfg = TrainConfig.from_dict(data["config"])
-    ev = evaluate(net, test.images[:COUNT], test.labels[:COUNT], load_graph("complete", 2).mix_matrix(), cfg.world_config(), 2,
-                  "greedy", seed=0, communicate=cfg.communicate)
+    ev, *_ = vectorized(resolve_model("mnist-f4t7"), test, "complete", 2, COUNT)
     return test.labels[:COUNT].tolist(), ev.predicted.tolist()
 
 

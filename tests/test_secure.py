@@ -25,7 +25,7 @@ import zenoh  # noqa: E402
 from bus.acl import access_control  # noqa: E402
 from bus.session import BusConfig, BusError, close_session, free_port, open_hub, open_session  # noqa: E402
 from deploy.keys import make_keys  # noqa: E402
-from test_swarm import read_predictions, swarm, test_set  # noqa: E402,F401  (the Swarm fixtures)
+from test_swarm import read_predictions, swarm, test_set, vectorized  # noqa: E402,F401  (the Swarm fixtures)
 from watch_probe import poll_state  # noqa: E402
 
 RUN = "sec"
@@ -251,10 +251,6 @@ def test_maic_keys_without_cryptography_says_what_to_install(tmp_path, capsys, m
 
 
 def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_path, test_set):
-    from agents.graph import load_graph
-    from learner.checkpoint import load_model
-    from learner.config import TrainConfig
-    from learner.evaluate import evaluate
     from learner.models import resolve_model
 
     count, pred, port = 300, tmp_path / "pred.csv", free_port()
@@ -272,10 +268,7 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
     s.wait_line(r"secure hub on tls/127\.0\.0\.1:\d+: mutual TLS")
     # the watcher ran as the observer, whom the hub lets receive: it saw the outcomes and the traced episodes
     assert seen.get("outcome", 0) >= 1 and seen.get("episode", 0) >= 1, seen
-    net, data = load_model(resolve_model("mnist-f4t7"))
-    cfg = TrainConfig.from_dict(data["config"])
-    ev = evaluate(net, test_set.images[:count], test_set.labels[:count], load_graph("directed-ring", 3).mix_matrix(),
-                  cfg.world_config(), 3, "greedy", seed=0, communicate=cfg.communicate)
+    ev, *_ = vectorized(resolve_model("mnist-f4t7"), test_set, "directed-ring", 3, count)
     labels, predicted = read_predictions(pred)
     assert labels == test_set.labels[:count].tolist() and predicted == ev.predicted.tolist()
 

@@ -294,6 +294,27 @@ def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_s
     assert abs(ev.accuracy - after) < 1e-9
 
 
+def test_the_swarms_learner_follows_the_trainers_learning_rate_schedule(swarm, tmp_path):
+    """--lr-schedule cosine: the learner sets each epoch's rate as the vectorized trainer does (the
+    checkpoint after each epoch holds the rate Adam used in it), and --policy-trains all reaches it."""
+    from learner.config import TrainConfig
+    from learner.schedule import learning_rate
+
+    out = tmp_path / "run"
+    s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "256", "--test-subset", "100",
+              "--epochs-walk", "2", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.004", "--lr-policy", "0.002",
+              "--lr-schedule", "cosine", "--policy-trains", "all", "--reward", "ce", "--out", str(out))
+    assert s.finish(timeout=150) == 0, s.text()
+    cfg = TrainConfig(epochs_walk=2, epochs_policy=1, lr=0.004, lr_policy=0.002, lr_schedule="cosine")
+    rates = [torch.load(out / f"epoch{e:03d}.pt", map_location="cpu", weights_only=True)["optimizer"]["param_groups"][0]["lr"]
+             for e in (1, 2)]
+    assert rates == [learning_rate(cfg, 0), learning_rate(cfg, 1)] == [0.004, 0.002]
+    last = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    assert last["stage"] == 2 and last["optimizer"]["param_groups"][0]["lr"] == learning_rate(cfg, 2) == 0.002
+    # stage 2 trained every module: the optimizer holds all of the network's parameters
+    assert len(last["optimizer"]["param_groups"][0]["params"]) == len(last["model"])
+
+
 # -------------------------------------------------------------------------------- consensus
 
 

@@ -13,7 +13,7 @@ from agents.net import DECISION_MODULES, PERCEPTION_MODULES
 from learner import checkpoint
 from learner.config import TrainConfig
 from learner.evaluate import evaluate
-from learner.schedule import stage_of
+from learner.schedule import learning_rate, stage_of
 from learner.train import make_optimizer, prepare, train, train_epoch
 
 TIMING = {"train_seconds", "images_per_s"}
@@ -66,6 +66,43 @@ def test_stage_one_leaves_the_decision_modules_alone(make_images, tmp_path):
     train_epoch(run, opt, 0, progress=False)
     assert not _changed(decision, run.net)
     assert _changed(perception, run.net) == set(perception)
+
+
+def test_policy_trains_all_moves_every_module_in_stage_two(make_images, tmp_path):
+    cfg = _tiny(out=str(tmp_path), policy_trains="all")
+    run = prepare(cfg, make_images(40, seed=1), make_images(8, seed=2))
+    opt = make_optimizer(run.net, 2, cfg)
+    assert all(p.requires_grad for p in run.net.parameters())
+    everything = _snapshot(run.net, PERCEPTION_MODULES + DECISION_MODULES)
+    train_epoch(run, opt, 1, progress=False)
+    assert _changed(everything, run.net) == set(everything)
+
+
+def test_learning_rate_schedules_restart_at_each_stage():
+    cfg = _tiny(epochs_walk=4, epochs_policy=2, lr=2e-3, lr_policy=1e-3)
+    assert [learning_rate(cfg, e) for e in range(6)] == [2e-3] * 4 + [1e-3] * 2
+    cfg.lr_schedule = "cosine"
+    rates = [learning_rate(cfg, e) for e in range(6)]
+    assert rates[0] == 2e-3 and rates[4] == 1e-3  # each stage starts at its own rate
+    assert rates[0] > rates[1] > rates[2] > rates[3] > 0 and rates[4] > rates[5] > 0
+    assert rates[2] == pytest.approx(1e-3) and rates[5] == pytest.approx(0.5e-3)  # half-way down the cosine
+
+
+def test_cosine_schedule_reaches_the_optimizer_metrics_and_resume(make_images, tmp_path):
+    """The rate of each epoch is the one Adam used (the checkpoint's param group) and the metrics row's;
+    a resumed run sets it again rather than keeping the checkpoint's."""
+    cfg = _tiny(out=str(tmp_path), lr_schedule="cosine", epochs_walk=3, epochs_policy=1, lr=4e-3)
+    images, tests = make_images(40, seed=1), make_images(8, seed=2)
+    train(cfg, run=prepare(cfg, images, tests), plot=False)
+    rows = _rows(tmp_path)
+    assert [r["lr"] for r in rows] == [learning_rate(cfg, e) for e in range(4)]
+    for e in range(1, 5):
+        saved = torch.load(tmp_path / f"epoch{e:03d}.pt", map_location="cpu", weights_only=True)
+        assert saved["optimizer"]["param_groups"][0]["lr"] == rows[e - 1]["lr"]
+    more = _tiny(out=str(tmp_path), lr_schedule="cosine", epochs_walk=3, epochs_policy=2, lr=4e-3)
+    train(more, resume=True, run=prepare(more, images, tests), plot=False)
+    last = torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=True)
+    assert last["optimizer"]["param_groups"][0]["lr"] == learning_rate(more, 4) == _rows(tmp_path)[-1]["lr"]
 
 
 # ---------------------------------------------------------------------------------------------- resume

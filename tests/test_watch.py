@@ -23,6 +23,7 @@ from bus.session import BusConfig, close_session, free_port, open_session
 
 pytest.importorskip("aiohttp", reason="maic watch needs aiohttp (pip install 'maic[watch]')")
 import cdp  # noqa: E402 - tests/cdp.py, after the skip: it drives Chromium with aiohttp
+from test_swarm import read_predictions, vectorized  # noqa: E402
 from watch_probe import poll_state  # noqa: E402
 if cdp.find() is None:
     pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
@@ -79,29 +80,6 @@ async def drawn_episode(page, after: float) -> dict:
         raise AssertionError(f"no episode drawn after {after}; the page holds {seen}") from None
 
 
-def predicted(path: Path) -> list[int]:
-    import csv
-
-    with open(path) as fh:
-        return [int(r["predicted"]) for r in csv.DictReader(fh)]
-
-
-def vectorized(graph: Path, data: Path, count: int) -> list[int]:
-    from agents.data import load_dataset
-    from agents.graph import load_graph
-    from learner.checkpoint import load_model
-    from learner.config import TrainConfig
-    from learner.evaluate import evaluate
-    from learner.models import resolve_model
-
-    net, ckpt = load_model(resolve_model("mnist-f4t7"))
-    cfg = TrainConfig.from_dict(ckpt["config"])
-    test = load_dataset("mnist", False, data, download=False)
-    ev = evaluate(net, test.images[:count], test.labels[:count], load_graph(str(graph), 3).mix_matrix(), cfg.world_config(),
-                  3, "greedy", seed=0, communicate=cfg.communicate)
-    return ev.predicted.tolist()
-
-
 def check_against_bus(shown: dict, traces: Traces) -> None:
     assert set(shown["poses"]) == {"0", "1", "2"}
     for agent, poses in shown["poses"].items():
@@ -156,7 +134,11 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
         _, err = watch.communicate(timeout=20)
     assert traces.drops.total == 0 and "dropped" not in err, err
     # watched and traced, the swarm still predicts exactly what the vectorized evaluator does
-    assert predicted(tmp_path / "pred.csv") == vectorized(graph, mnist_dir, 960)
+    from agents.data import load_dataset
+    from learner.models import resolve_model
+
+    ev, *_ = vectorized(resolve_model("mnist-f4t7"), load_dataset("mnist", False, mnist_dir, download=False), str(graph), 3, 960)
+    assert read_predictions(tmp_path / "pred.csv")[1] == ev.predicted.tolist()
     shot = Path(os.environ.get("MAIC_WATCH_SCREENSHOT") or tmp_path / "watch.png")
     shot.write_bytes(out["png"])
     from PIL import Image, ImageStat

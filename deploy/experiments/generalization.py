@@ -11,7 +11,6 @@ from __future__ import annotations
 import torch
 
 from agents.config import WorldConfig
-from agents.graph import load_graph
 from deploy.experiments import common, cost, figures
 from deploy.experiments.runner import Cell, Context, Report
 from deploy.experiments.table import Table
@@ -54,7 +53,7 @@ def measure_horizons(run: Run, ctx: Context) -> dict:
 
 def measure_agents(run: Run, ctx: Context) -> dict:
     wcfg = run.cfg.world_config()
-    return {"runs": {str(n): accuracies(run, wcfg, n, load_graph(run.cfg.graph, n, need_strong=n > 1).mix_matrix())
+    return {"runs": {str(n): accuracies(run, wcfg, n, run.cfg.load_graph(n).mix_matrix())
                      for n in RUN_AGENTS}}
 
 

@@ -3,8 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from agents.swarm_config import ConfigError
-from bus import keys
+from agents.swarm_config import ConfigError, SwarmConfig
 from bus.session import DEFAULT_HUB
 
 
@@ -22,18 +21,14 @@ def add_commands(sub) -> None:
     p.set_defaults(func=cmd_watch)
 
 
-def check(args: argparse.Namespace) -> None:
-    """Every flag within what it allows, before anything opens: a one-line ConfigError."""
-    try:
-        keys.check_run(args.run)
-    except ValueError:
-        raise ConfigError(f"--run {args.run!r}: a name of letters, digits, '_', '-' or '.'") from None
+def check(args: argparse.Namespace) -> SwarmConfig:
+    """Every flag within what it allows, before anything opens: a one-line ConfigError. The bus flags are
+    checked as the swarm's processes check theirs (SwarmConfig.check_bus)."""
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: a TCP port, 0..65535 (0 = a free one)")
-    if not args.hub:
-        raise ConfigError("--hub '': give a Zenoh endpoint such as tcp/127.0.0.1:7447")
     if not args.every > 0:
         raise ConfigError(f"--every {args.every}: must be above 0")
+    return SwarmConfig(run=args.run, hub=args.hub, tls=args.tls, zenoh_config=args.zenoh_config).check_bus()
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
@@ -41,9 +36,9 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from deploy.swarm_cli import exit_now
     from deploy.watch.observer import observer_bus
 
-    check(args)
+    cfg = check(args)
     try:
-        bus = observer_bus(args.hub, args.tls, args.zenoh_config)
+        bus = observer_bus(cfg)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     try:

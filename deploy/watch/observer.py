@@ -15,8 +15,9 @@ from __future__ import annotations
 import logging
 from typing import Any, Callable
 
+from agents.swarm_config import SwarmConfig
 from bus import keys, wire
-from bus.session import DEFAULT_HUB, BusConfig, BusError, close_session, open_session, tls_files
+from bus.session import BusConfig, BusError, close_session, open_session, tls_files
 from deploy.watch.state import digest
 
 log = logging.getLogger("maic.watch")
@@ -24,20 +25,17 @@ log = logging.getLogger("maic.watch")
 Deliver = Callable[[str, tuple], None]  # ("payload", (kind, digest)) or ("alive", (role, i, alive))
 
 
-def observer_bus(hub: str = DEFAULT_HUB, tls: str = "", zenoh_config: str = "") -> BusConfig:
-    """The watcher's BusConfig: a plain loopback peer, or with `tls` secure mode's observer identity
-    (a client of the router hub, which lets it receive everything of the run and put nothing)."""
-    if not tls:
-        return BusConfig(hub=hub, zenoh_config=zenoh_config)
-    if zenoh_config:
-        raise ValueError(f"--tls with --zenoh-config {zenoh_config}: choose one (--tls builds the session itself)")
+def observer_bus(cfg: SwarmConfig) -> BusConfig:
+    """The watcher's BusConfig for a checked cfg (SwarmConfig.check_bus): a plain loopback peer, or with
+    --tls secure mode's observer identity (a client of the router hub, which lets it receive everything of
+    the run and put nothing)."""
+    if not cfg.tls:
+        return BusConfig(hub=cfg.hub, zenoh_config=cfg.zenoh_config)
     try:
-        tls_files(tls, "observer")
+        tls_files(cfg.tls, "observer")
     except BusError as exc:
         raise ValueError(str(exc)) from None
-    if hub == DEFAULT_HUB:  # as for the swarm's processes: secure mode's default hub is the same port over TLS
-        hub = "tls/" + DEFAULT_HUB.split("/", 1)[1]
-    return BusConfig(hub=hub, tls=tls, identity="observer")
+    return BusConfig(hub=cfg.hub, tls=cfg.tls, identity="observer")
 
 
 def subscriptions(run: str) -> list[tuple[str, str, Callable[[str], int | None] | int]]:

@@ -13,7 +13,6 @@ import collections
 import json
 import logging
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -84,10 +83,7 @@ class Watch:
 
     def _apply(self, what: str, args: tuple) -> None:
         try:
-            if what == "alive":
-                self.state.on_alive(*args)
-            else:
-                self.state.apply(*args)
+            {"alive": self.state.on_alive, "payload": self.state.apply}[what](*args)  # observer.Deliver's two kinds
         except Exception as exc:  # a payload that fits the schema but not the state: dropped, never fatal
             if self.observer is not None:
                 self.observer.drops.drop(args[0] if what == "payload" else what, f"{type(exc).__name__}: {exc}")
