@@ -85,6 +85,35 @@ def test_gated_cell_equals_lstm_cell(n):
     assert torch.allclose(got_c, want_c, atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("uses", ["h", "c", "both"])
+def test_gated_cell_gradients_equal_lstm_cells(uses):
+    """GatedCell's split weights and gate order give nn.LSTMCell's gradients, for every input and weight,
+    with the gradient reaching h' only, c' only or both."""
+    torch.manual_seed(3)
+    n, rows = 8, 5
+    ref = torch.nn.LSTMCell(3 * n, n).double()
+    cell = GatedCell(n).double()
+    cell.load_lstm_cell(ref)
+    b, dbar, lam, h, c = (torch.randn(rows, n, dtype=torch.float64, requires_grad=True) for _ in range(5))
+    w_h, w_c = torch.randn(rows, n, dtype=torch.float64), torch.randn(rows, n, dtype=torch.float64)
+
+    def loss(hh, cc):
+        return {"h": (hh * w_h).sum(), "c": (cc * w_c).sum(), "both": (hh * w_h).sum() + (cc * w_c).sum()}[uses]
+
+    got = loss(*cell(F.linear(torch.cat([b, lam], 1), cell.percept_weight, cell.bias), dbar, h, c))
+    want = loss(*ref(torch.cat([b, dbar, lam], 1), (h, c)))
+    inputs = [b, dbar, lam, h, c]
+    g_got = torch.autograd.grad(got, inputs + [cell.percept_weight, cell.recurrent_weight, cell.bias])
+    g_want = torch.autograd.grad(want, inputs + [ref.weight_ih, ref.weight_hh, ref.bias_ih])
+    for a, e in zip(g_got[:5], g_want[:5]):
+        assert torch.allclose(a, e, atol=1e-12, rtol=0)
+    order = torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])  # (i, f, o, g)
+    w_ih, w_hh = g_want[5][order], g_want[6][order]
+    assert torch.allclose(g_got[5], torch.cat([w_ih[:, :n], w_ih[:, 2 * n:]], 1), atol=1e-12, rtol=0)
+    assert torch.allclose(g_got[6], torch.cat([w_ih[:, n:2 * n], w_hh], 1), atol=1e-12, rtol=0)
+    assert torch.allclose(g_got[7], g_want[7][order], atol=1e-12, rtol=0)
+
+
 def test_gated_cell_shapes_and_init_scale():
     n = 10
     cell = GatedCell(n)
