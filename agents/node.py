@@ -128,7 +128,7 @@ class AgentNode(BusNode):
         old = sorted(k[1] for k in self.box.keys() if k[0] == "weights")[:-3]  # keep the 3 newest
         self.box.discard(lambda k: k[0] == "weights" and k[1] in old)
 
-    def _fits(self, batch: int, t: torch.Tensor, width: int | None, what: str) -> bool:
+    def _check(self, batch: int, t: torch.Tensor, width: int | None, what: str) -> None:
         """Check a per-batch tensor as far as this agent can tell now (WireError if it does not fit).
 
         Its width is the network's (message size or classes) once weights are loaded; its rows are
@@ -144,20 +144,19 @@ class AgentNode(BusNode):
             raise wire.WireError(f"{what}: {t.shape[0]} rows for a batch of {expect[1]} episodes")
         if not bool(torch.isfinite(t).all()):
             raise wire.WireError(f"{what}: non-finite values")
-        return True
 
     def _on_msg(self, msg: dict) -> None:
         if not 0 <= msg["step"] < MAX_STEPS:
             raise wire.WireError(f"step {msg['step']} out of range")
         width = self.net.cfg.message if self.net is not None else None
         b, t, j = msg["batch"], msg["step"], msg["sender"]
-        if self._fits(b, msg["message"], width, f"message of agent {j}"):
-            if self._expect is not None and b == self._expect[0]:
-                if t <= self.consumed:
-                    raise wire.WireError(f"message of agent {j}: batch {b} step {t} was already taken (a duplicate?)")
-                self.heard[j] = time.monotonic()
-            if self.box.append(("msg", b, t, j), msg["message"]):
-                raise wire.WireError(f"message of agent {j}: more than 16 candidates for batch {b} step {t}")
+        self._check(b, msg["message"], width, f"message of agent {j}")
+        if self._expect is not None and b == self._expect[0]:
+            if t <= self.consumed:
+                raise wire.WireError(f"message of agent {j}: batch {b} step {t} was already taken (a duplicate?)")
+            self.heard[j] = time.monotonic()
+        if self.box.append(("msg", b, t, j), msg["message"]):
+            raise wire.WireError(f"message of agent {j}: more than 16 candidates for batch {b} step {t}")
 
     def _on_consensus(self, msg: dict) -> None:
         if not 0 <= msg["round"] <= self._max_rounds + 1:
@@ -166,22 +165,23 @@ class AgentNode(BusNode):
         what = f"consensus payload of agent {msg['sender']}"
         if not all(tuple(msg[f].shape) == tuple(msg["sigma_y"].shape) for f in ("max", "min")):
             raise wire.WireError(f"{what}: sigma_y, max and min differ in shape")
-        if all(self._fits(msg["batch"], msg[f], width, what) for f in ("sigma_y", "max", "min")):
-            if not bool(torch.isfinite(msg["sigma_z"]).all()):
-                raise wire.WireError(f"{what}: non-finite sigma_z")
-            b, j, at = msg["batch"], msg["sender"], self.round_at
-            if b <= self.agreed:
-                raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
-            if at is not None and b == at[0] and msg["round"] < at[1] and not msg["done"]:
-                raise wire.WireError(f"{what}: round {msg['round']}, older than round {at[1]} being run")
-            if msg["done"]:  # a stopped node's final payload, republished while its out-neighbours may run
-                self.box.put(("seen-done", b, j), True)
-                if j in self.ins:
-                    self.box.append(("done", b, j), msg)
-            elif j in self.ins:  # (an out-neighbour's running rounds are not for this node: only its `done` is)
-                self.heard[j] = time.monotonic()
-                if self.box.append(("cons", b, j, msg["round"]), msg):
-                    raise wire.WireError(f"{what}: more than 16 candidates for batch {b} round {msg['round']}")
+        for f in ("sigma_y", "max", "min"):
+            self._check(msg["batch"], msg[f], width, what)
+        if not bool(torch.isfinite(msg["sigma_z"]).all()):
+            raise wire.WireError(f"{what}: non-finite sigma_z")
+        b, j, at = msg["batch"], msg["sender"], self.round_at
+        if b <= self.agreed:
+            raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
+        if at is not None and b == at[0] and msg["round"] < at[1] and not msg["done"]:
+            raise wire.WireError(f"{what}: round {msg['round']}, older than round {at[1]} being run")
+        if msg["done"]:  # a stopped node's final payload, republished while its out-neighbours may run
+            self.box.put(("seen-done", b, j), True)
+            if j in self.ins:
+                self.box.append(("done", b, j), msg)
+        elif j in self.ins:  # (an out-neighbour's running rounds are not for this node: only its `done` is)
+            self.heard[j] = time.monotonic()
+            if self.box.append(("cons", b, j, msg["round"]), msg):
+                raise wire.WireError(f"{what}: more than 16 candidates for batch {b} round {msg['round']}")
 
     def _query_weights(self) -> None:
         self.ask(keys.weights(self.run), "weights", self._on_weights, self.swarm.weights_timeout)

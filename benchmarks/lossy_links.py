@@ -18,7 +18,6 @@ import json
 import os
 import re
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from swarm_eval import swarm_eval
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # tests/: consensus_reference.agree_over_bus
 DROPS = (0.0, 0.05, 0.1, 0.2, 0.3)
 GRAPHS = ("directed-ring", "complete")
 
@@ -44,33 +43,21 @@ def swarm_row(model: str, graph: str, images: int, extra: list[str]) -> dict:
 
 
 def consensus_row(graph_name: str, drop: float, msg_wait: float, seed: int) -> dict:
-    from agents.agreement import agree
+    from consensus_reference import agree_over_bus
     from agents.graph import load_graph
-    from agents.node import AgentNode
     from agents.swarm_config import SwarmConfig
-    from bus.session import BusConfig, close_session, free_port, open_session
+    from bus.session import free_port
 
     graph = load_graph(graph_name, 4)
     q = torch.softmax(3 * torch.randn(4, 64, 10, generator=torch.Generator().manual_seed(seed)), -1)
     swarm = SwarmConfig(run="bench", hub=f"tcp/127.0.0.1:{free_port()}", robust=True, msg_wait=msg_wait,
                         faults=f"drop={drop},seed={seed}").validate()
-    session = open_session(BusConfig(hub=swarm.hub, serve_hub=True, listen=""))
-    out: dict[int, object] = {}
-    try:
-        nodes = [AgentNode(i, graph, swarm) for i in range(4)]
-        for node in nodes:
-            node.session = session
-            node.declare(session)
-        threads = [threading.Thread(target=lambda nd=nd: out.__setitem__(nd.i, agree(nd, 0, q[nd.i], swarm.tol, swarm.max_rounds)))
-                   for nd in nodes]
-        t0 = time.monotonic()
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(120)
-        seconds = time.monotonic() - t0
-    finally:
-        close_session(session)
+    t0 = time.monotonic()
+    out, _ = agree_over_bus(graph, q, swarm, 120)
+    seconds = time.monotonic() - t0
+    failed = [r for r in out.values() if isinstance(r, Exception)]
+    if failed or len(out) < 4:
+        raise RuntimeError(f"consensus on {graph_name} at drop {drop}: {failed or 'an agent did not finish'}")
     mean = q.double().mean(0)
     return {"graph": graph_name, "drop": drop, "seed": seed, "rounds": [out[i].rounds for i in range(4)],
             "max_error": max(float((out[i].value - mean).abs().max()) for i in range(4)),

@@ -240,10 +240,11 @@ class LearnerNode(BusNode):
             return True
         parts = items.pop(("traj", b, i), [])
         ep = items[("ep", b)]
-        good = next((p for p in parts if not trajectory_fits(p, ep, self.net.cfg)), None)
-        for p in parts:
+        why = [trajectory_fits(p, ep, self.net.cfg) for p in parts]  # '' where it fits
+        good = next((p for p, w in zip(parts, why) if not w), None)
+        for p, w in zip(parts, why):
             if p is not good:
-                self.drops.drop("trajectory", f"agent {i} batch {b}: {trajectory_fits(p, ep, self.net.cfg)}")
+                self.drops.drop("trajectory", f"agent {i} batch {b}: {w or 'a second candidate'}")
         if good is None:
             return False
         items[("took", b, i)] = good

@@ -5,7 +5,8 @@ To check it, the tests need what no agent can have: every node at once. `ratio_c
 all n nodes as tensors with a leading node dimension, through the very update functions a node
 calls (so the floats can be compared bit for bit); `make_nodes` and `run_lockstep` drive n real
 nodes in lockstep, with an optional loss model; `mixing_matrix` is the round as a matrix, for
-checks and for the benchmarks' oracle. Benchmarks import this file by putting tests/ on sys.path.
+checks and for the benchmarks' oracle; `agree_over_bus` runs every agent's own consensus
+(agents/agreement.py) in threads over one real Zenoh hub. Benchmarks import this file by putting tests/ on sys.path.
 """
 from __future__ import annotations
 
@@ -160,3 +161,36 @@ def nodes_result(nodes: Sequence[RatioConsensusNode]) -> ConsensusResult:
         max(node.spread for node in nodes),
         all(node.converged for node in nodes),
     )
+
+
+def agree_over_bus(graph, q: torch.Tensor, swarm, timeout: float) -> tuple[dict[int, object], list]:
+    """Every agent's own consensus (AgentNode.agree, agents/agreement.py) on q[i] (n, G, M), each in its own
+    thread, over one Zenoh hub opened here at swarm.hub: ({agent: Consensus, or the exception it raised},
+    the nodes, for their counters). Threads still running after `timeout` s are left behind."""
+    import threading
+
+    from agents.node import AgentNode
+    from bus.session import BusConfig, close_session, open_session
+
+    session = open_session(BusConfig(hub=swarm.hub, serve_hub=True, listen=""))
+    results: dict[int, object] = {}
+    try:
+        nodes = [AgentNode(i, graph, swarm) for i in range(graph.n)]
+        for node in nodes:
+            node.session = session
+            node.declare(session)
+
+        def run(node):
+            try:
+                results[node.i] = node.agree(0, q[node.i], swarm.tol, swarm.max_rounds)
+            except Exception as exc:  # the caller's to report
+                results[node.i] = exc
+
+        threads = [threading.Thread(target=run, args=(node,)) for node in nodes]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(timeout)
+    finally:
+        close_session(session)
+    return results, nodes

@@ -112,38 +112,14 @@ def test_at_ten_percent_drop_every_episode_agrees_and_accuracy_holds(swarm, tmp_
 
 def consensus_under_loss(graph, q: torch.Tensor, spec: str, msg_wait: float = 0.01, tol: float = 1e-6):
     """Every agent's AgentNode consensus in its own thread over one Zenoh hub, with injected faults."""
-    import threading
-
-    from agents.agreement import agree
-    from agents.node import AgentNode
+    from consensus_reference import agree_over_bus
     from agents.swarm_config import SwarmConfig
-    from bus.session import BusConfig, close_session, free_port, open_session
+    from bus.session import free_port
 
     swarm = SwarmConfig(run="lossy", hub=f"tcp/127.0.0.1:{free_port()}", tol=tol, step_timeout=10, robust=True,
                         msg_wait=msg_wait, faults=spec).validate()
-    session = open_session(BusConfig(hub=swarm.hub, serve_hub=True, listen=""))
-    results: dict[int, object] = {}
-    try:
-        nodes = [AgentNode(i, graph, swarm) for i in range(graph.n)]
-        for node in nodes:
-            node.session = session
-            node.declare(session)
-
-        def run(node):
-            try:
-                results[node.i] = agree(node, 0, q[node.i], tol, swarm.max_rounds)
-            except Exception as exc:  # reported by the caller
-                results[node.i] = exc
-
-        threads = [threading.Thread(target=run, args=(node,)) for node in nodes]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(60)
-        counts = [node.injector.counts["dropped"] for node in nodes]
-    finally:
-        close_session(session)
-    return results, counts
+    results, nodes = agree_over_bus(graph, q, swarm, 60)
+    return results, [node.injector.counts["dropped"] for node in nodes]
 
 
 @pytest.mark.parametrize("drop", [0.1, 0.3])

@@ -332,36 +332,15 @@ def strong_digraphs(draw) -> Graph:
 @given(st.data())
 def test_consensus_over_the_bus_reaches_the_exact_average(data):
     """Agent nodes on random strongly connected digraphs, each in its own thread, over one Zenoh hub."""
-    from consensus_reference import ratio_consensus
-    from agents.node import AgentNode
+    from consensus_reference import agree_over_bus, ratio_consensus
     from agents.swarm_config import SwarmConfig
-    from bus.session import BusConfig, close_session, free_port, open_session
+    from bus.session import free_port
 
     graph = data.draw(strong_digraphs())
     seed = data.draw(st.integers(0, 1000))
     q = torch.randn(graph.n, 5, 10, generator=torch.Generator().manual_seed(seed))
     swarm = SwarmConfig(run=f"c{seed}", hub=f"tcp/127.0.0.1:{free_port()}", tol=1e-6, step_timeout=10)
-    session = open_session(BusConfig(hub=swarm.hub, serve_hub=True, listen=""))
-    try:
-        nodes = [AgentNode(i, graph, swarm) for i in range(graph.n)]
-        for node in nodes:
-            node.session = session
-            node.declare(session)
-        results: dict[int, object] = {}
-
-        def run(node):
-            try:
-                results[node.i] = node.agree(0, q[node.i], swarm.tol, swarm.max_rounds)
-            except Exception as exc:  # reported below
-                results[node.i] = exc
-
-        threads = [threading.Thread(target=run, args=(node,)) for node in nodes]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(30)
-    finally:
-        close_session(session)
+    results, nodes = agree_over_bus(graph, q, swarm, 30)
     assert all(not isinstance(r, Exception) for r in results.values()), results
     mean = q.double().mean(0)
     want = ratio_consensus(q.double(), graph, tol=1e-6, window=nodes[0].window)
