@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from agents.net import AgentNet
+from agents.net import PERCEPTION_MODULES, AgentNet
 
 
 class AgentState(NamedTuple):
@@ -44,6 +44,14 @@ def zero_inbox(groups: int, senders: int, message: int, device: torch.device | s
     return torch.zeros(groups, senders, message, device=device)
 
 
+def perception_trains(net: AgentNet) -> bool:
+    """Whether a gradient can reach a module before the decision cell now: stage 1, or stage 2 with
+    --policy-trains all. When none can (the paper's stage 2), the belief chain — belief LSTM,
+    messages, decoder, prediction — needs no backward pass: its values are constants to the
+    decision cell and the policy, so step() and perceive() keep it off the autograd graph."""
+    return torch.is_grad_enabled() and any(p.requires_grad for p in net.parameters_of(PERCEPTION_MODULES))
+
+
 def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool = True) -> torch.Tensor:
     """The pose-only part of a step: b and λ, already projected onto the LSTM gates.
 
@@ -54,6 +62,10 @@ def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool 
     b_lam = torch.cat([net.features(obs), net.pose(pose)], dim=1)
     if not decide:
         return F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
+    if not perception_trains(net):  # only the decision cell's half can carry a gradient
+        with torch.no_grad():
+            belief = F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
+        return torch.cat([belief, F.linear(b_lam, net.decision.percept_weight, net.decision.bias)], dim=1)
     cells = (net.belief, net.decision)
     weight = torch.cat([cell.percept_weight for cell in cells], dim=0)
     bias = torch.cat([cell.bias for cell in cells], dim=0)
@@ -81,8 +93,11 @@ def step(
     """Advance every row by one step. `decide=False` skips the decision cell (random walks);
     `send=False` skips the message (the last step's message has no reader) and returns None."""
     four_n = 4 * net.cfg.hidden
+    belief_percept = percept[:, :four_n]
+    if not perception_trains(net):  # the belief chain: constants to what trains (see perception_trains)
+        belief_percept = belief_percept.detach()
     dbar = mix_messages(net, inbox, mix)
-    h, c = net.belief(percept[:, :four_n], dbar, state.h, state.c)
+    h, c = net.belief(belief_percept, dbar, state.h, state.c)
     if decide:
         hd, cd = net.decision(percept[:, four_n:], dbar, state.hd, state.cd)
         logits = net.policy(hd)

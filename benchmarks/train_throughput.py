@@ -30,7 +30,7 @@ from learner.train import make_optimizer, prepare
 from agents.data import ImageSet
 
 OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_size", "layout", "hidden", "message",
-           "conv1", "conv2", "reward", "threads", "device", "seed")
+           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains")
 
 
 def device_sync(device: str):
@@ -152,6 +152,7 @@ def main() -> None:
         "horizon": cfg.horizon, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size, "conv": [cfg.conv1, cfg.conv2],
         "nproc": args.nproc, "threads": threads, "peak_matmul_gflop_s": round(peak / 1e9, 1),
         "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+        "policy_trains": cfg.policy_trains, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     if args.plain:
         torch.set_num_threads(threads * args.nproc)  # the same cores the maic run gets

@@ -176,6 +176,41 @@ def test_decision_learns_only_through_log_prob_and_predict_only_through_reward()
             assert _nonzero(grad), name
 
 
+@pytest.mark.parametrize("policy", ["sample", "replay"])
+def test_frozen_perception_stays_off_the_graph_with_the_same_decision_gradients(policy):
+    """The paper's stage 2 (only decision and policy train): agents/step keeps the belief chain off
+    the autograd graph, and the decision modules get exactly the gradients of the full graph."""
+    from agents.step import perception_trains
+
+    def grads(frozen: bool):
+        net = _net()
+        for p in net.parameters_of(PERCEPTION_MODULES):
+            p.requires_grad_(not frozen)
+        assert perception_trains(net) == (not frozen)
+        cfg, g = net.cfg, torch.Generator().manual_seed(3)
+        B, R, N = 3, 2, 3
+        images = torch.rand(B, cfg.channels, cfg.image_height, cfg.image_width, generator=g)
+        labels = torch.randint(0, cfg.classes, (B,), generator=g)
+        wcfg = WorldConfig(window=cfg.window, stride=2, horizon=4, layout="random")
+        poses0 = world.initial_poses("random", B * R, N, cfg.image_height, cfg.image_width, cfg.window, g).view(B, R, N, 2)
+        mix = load_graph("ring", N).mix_matrix()
+        actions = torch.randint(0, cfg.actions, (3, B, R, N), generator=g) if policy == "replay" else None
+        out = rollout(net, images, poses0, mix, wcfg, policy, actions=actions, generator=g)
+        r = reward(out.q_bar, labels, "l2")
+        generalized_pg_loss(out.log_prob, r).backward()
+        return out, r, {name: p.grad for name, p in net.named_parameters() if name.split(".")[0] in DECISION_MODULES}
+
+    full_out, full_r, full = grads(frozen=False)
+    out, r, fast = grads(frozen=True)
+    assert torch.equal(out.actions, full_out.actions)
+    assert torch.allclose(out.log_prob, full_out.log_prob, atol=1e-6)
+    assert not out.q.requires_grad and not r.requires_grad  # nothing that trains depends on the belief chain
+    assert full_out.q.requires_grad
+    for name, grad in full.items():
+        assert _nonzero(grad), name
+        torch.testing.assert_close(fast[name], grad, atol=1e-6, rtol=1e-5, msg=name)
+
+
 def test_random_walk_gives_the_decision_modules_no_gradient():
     net = _net()
     cfg = net.cfg

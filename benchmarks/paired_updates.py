@@ -1,0 +1,61 @@
+"""maic's update against the plain reference, alternated update by update in one process.
+
+benchmarks/train_throughput.py times blocks of updates one after the other; on these shared VMs the
+speed drifts by up to 2× within minutes, so two blocks a minute apart can differ by more than what
+is being measured. Here one maic update and one plain update alternate --updates times on one
+thread, and the medians (and 20th percentiles) of each are compared: drift hits both alike.
+
+    PYTHONPATH=benchmarks python benchmarks/paired_updates.py --stage 1 --batch-size 32 --updates 80
+
+Batch 32 at one thread is one process's share of a batch of 64 under --nproc 2. Prints one JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+
+from deploy.cli import add_config_flags, config_from_args
+from train_throughput import OPTIONS, maic_update, plain_update
+
+
+def quantile(values: list[float], q: float) -> float:
+    return sorted(values)[int(q * (len(values) - 1))]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_flags(parser, only=OPTIONS)
+    parser.add_argument("--stage", type=int, choices=(1, 2), default=1)
+    parser.add_argument("--updates", type=int, default=60, help="updates of each, alternated")
+    args = parser.parse_args()
+    cfg = config_from_args(args)
+    torch.set_num_threads(max(1, cfg.threads or 1))
+    runs = {"maic": maic_update(cfg, args.stage), "plain": plain_update(cfg, args.stage)}
+    for update in runs.values():  # warm-up
+        for _ in range(3):
+            update()
+    ms: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(args.updates):
+        for name, update in runs.items():
+            t = time.perf_counter()
+            update()
+            ms[name].append((time.perf_counter() - t) * 1e3)
+    med = {name: statistics.median(v) for name, v in ms.items()}
+    p20 = {name: quantile(v, 0.2) for name, v in ms.items()}
+    print(json.dumps({
+        "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "horizon": cfg.horizon, "rollouts": cfg.rollouts,
+        "batch_size": cfg.batch_size, "threads": torch.get_num_threads(), "policy_trains": cfg.policy_trains,
+        "updates": args.updates, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "maic_ms_median": round(med["maic"], 2), "plain_ms_median": round(med["plain"], 2),
+        "maic_ms_p20": round(p20["maic"], 2), "plain_ms_p20": round(p20["plain"], 2),
+        "speedup_over_plain_median": round(med["plain"] / med["maic"], 3),
+        "speedup_over_plain_p20": round(p20["plain"] / p20["maic"], 3),
+    }))
+
+
+if __name__ == "__main__":
+    main()
