@@ -62,7 +62,7 @@ def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool 
     b_lam = torch.cat([net.features(obs), net.pose(pose)], dim=1)
     if not decide:
         return F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
-    if not perception_trains(net):  # only the decision cell's half can carry a gradient
+    if torch.is_grad_enabled() and not perception_trains(net):  # only the decision half can carry a gradient
         with torch.no_grad():
             belief = F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
         return torch.cat([belief, F.linear(b_lam, net.decision.percept_weight, net.decision.bias)], dim=1)
