@@ -125,8 +125,8 @@ def test_gated_cell_shapes_and_init_scale():
     assert cell.bias.abs().max() <= 2 * bound
 
 
-def _sampled_loss_parts(net, seed=0):
-    """A sampled rollout (N=3, complete graph, T=4, R=2) on random images: (log p, r)."""
+def _rollout_and_reward(net, seed=0, policy="sample", graph="complete"):
+    """A rollout (N=3, T=4, R=2) on random images, sampled or replaying random actions: (out, r)."""
     cfg = net.cfg
     g = torch.Generator().manual_seed(seed)
     B, R, N = 3, 2, 3
@@ -134,9 +134,16 @@ def _sampled_loss_parts(net, seed=0):
     labels = torch.randint(0, cfg.classes, (B,), generator=g)
     wcfg = WorldConfig(window=cfg.window, stride=2, horizon=4, layout="random")
     poses0 = world.initial_poses("random", B * R, N, cfg.image_height, cfg.image_width, cfg.window, g).view(B, R, N, 2)
-    mix = load_graph("complete", N).mix_matrix()
-    out = rollout(net, images, poses0, mix, wcfg, "sample", generator=g)
-    return out.log_prob, reward(out.q_bar, labels, "l2")
+    mix = load_graph(graph, N).mix_matrix()
+    actions = torch.randint(0, cfg.actions, (wcfg.horizon - 1, B, R, N), generator=g) if policy == "replay" else None
+    out = rollout(net, images, poses0, mix, wcfg, policy, actions=actions, generator=g)
+    return out, reward(out.q_bar, labels, "l2")
+
+
+def _sampled_loss_parts(net, seed=0):
+    """A sampled rollout on the complete graph: (log p, r)."""
+    out, r = _rollout_and_reward(net, seed)
+    return out.log_prob, r
 
 
 def _grads(net):
@@ -187,20 +194,11 @@ def test_frozen_perception_stays_off_the_graph_with_the_same_decision_gradients(
         for p in net.parameters_of(PERCEPTION_MODULES):
             p.requires_grad_(not frozen)
         assert perception_trains(net) == (not frozen)
-        cfg, g = net.cfg, torch.Generator().manual_seed(3)
-        B, R, N = 3, 2, 3
-        images = torch.rand(B, cfg.channels, cfg.image_height, cfg.image_width, generator=g)
-        labels = torch.randint(0, cfg.classes, (B,), generator=g)
-        wcfg = WorldConfig(window=cfg.window, stride=2, horizon=4, layout="random")
-        poses0 = world.initial_poses("random", B * R, N, cfg.image_height, cfg.image_width, cfg.window, g).view(B, R, N, 2)
-        mix = load_graph("ring", N).mix_matrix()
-        actions = torch.randint(0, cfg.actions, (3, B, R, N), generator=g) if policy == "replay" else None
-        out = rollout(net, images, poses0, mix, wcfg, policy, actions=actions, generator=g)
-        r = reward(out.q_bar, labels, "l2")
+        out, r = _rollout_and_reward(net, seed=3, policy=policy, graph="ring")
         generalized_pg_loss(out.log_prob, r).backward()
         return out, r, {name: p.grad for name, p in net.named_parameters() if name.split(".")[0] in DECISION_MODULES}
 
-    full_out, full_r, full = grads(frozen=False)
+    full_out, _, full = grads(frozen=False)
     out, r, fast = grads(frozen=True)
     assert torch.equal(out.actions, full_out.actions)
     assert torch.allclose(out.log_prob, full_out.log_prob, atol=1e-6)
