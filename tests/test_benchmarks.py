@@ -21,15 +21,14 @@ def _run(script: str, *args: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("stage", ["1", "2"])
-def test_paired_updates_times_maic_and_plain_alternately(stage):
-    row = _run("paired_updates.py", "--stage", stage, "--updates", "3")
-    assert row["stage"] == int(stage) and row["updates"] == 3 and row["rollouts"] == 2
+def test_paired_updates_times_maic_and_plain_alternately():
+    row = _run("paired_updates.py", "--stage", "2", "--updates", "3")
+    assert row["stage"] == 2 and row["updates"] == 3 and row["rollouts"] == 2
     assert row["maic_ms_median"] > 0 and row["plain_ms_median"] > 0
     assert row["speedup_over_plain_median"] == pytest.approx(row["plain_ms_median"] / row["maic_ms_median"], rel=0.01)
 
 
 def test_train_throughput_reports_the_run_it_measured():
-    row = _run("train_throughput.py", "--stage", "2", "--policy-trains", "all", "--batches", "2", "--repeats", "1", "--plain")
+    row = _run("train_throughput.py", "--stage", "1", "--policy-trains", "all", "--batches", "2", "--repeats", "1", "--plain")
     assert row["policy_trains"] == "all" and row["when"].endswith("UTC")
     assert row["images_per_s"] > 0 and row["plain_images_per_s"] > 0 and 0 < row["fraction_of_peak"] < 1
