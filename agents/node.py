@@ -152,9 +152,9 @@ class AgentNode(BusNode):
         b, t, j = msg["batch"], msg["step"], msg["sender"]
         self._check(b, msg["message"], width, f"message of agent {j}")
         if self._expect is not None and b == self._expect[0]:
+            self.heard[j] = time.monotonic()  # alive, even if this copy is refused below as late or a duplicate
             if t <= self.consumed:
                 raise wire.WireError(f"message of agent {j}: batch {b} step {t} was already taken (a duplicate?)")
-            self.heard[j] = time.monotonic()
         if self.box.append(("msg", b, t, j), msg["message"]):
             raise wire.WireError(f"message of agent {j}: more than 16 candidates for batch {b} step {t}")
 
@@ -172,6 +172,8 @@ class AgentNode(BusNode):
         b, j, at = msg["batch"], msg["sender"], self.round_at
         if b <= self.agreed:
             raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
+        if j in self.ins and not msg["done"]:  # alive: a neighbour that lags is not dead, though its old round is dropped
+            self.heard[j] = time.monotonic()
         if at is not None and b == at[0] and msg["round"] < at[1] and not msg["done"]:
             raise wire.WireError(f"{what}: round {msg['round']}, older than round {at[1]} being run")
         if msg["done"]:  # a stopped node's final payload, republished while its out-neighbours may run
@@ -179,7 +181,6 @@ class AgentNode(BusNode):
             if j in self.ins:
                 self.box.append(("done", b, j), msg)
         elif j in self.ins:  # (an out-neighbour's running rounds are not for this node: only its `done` is)
-            self.heard[j] = time.monotonic()
             if self.box.append(("cons", b, j, msg["round"]), msg):
                 raise wire.WireError(f"{what}: more than 16 candidates for batch {b} round {msg['round']}")
 

@@ -78,6 +78,32 @@ def test_a_delayed_payload_that_does_not_fit_is_a_counted_drop():
     assert sorted(got) == list(range(0, 20, 2)) and drops.counts == {"msg": 10}
 
 
+def test_a_lagging_neighbour_is_alive_though_its_old_rounds_and_late_messages_are_dropped():
+    """Dead means "sent nothing at all for --step-timeout": a payload refused as an old round or a late
+    step message still shows the sender is running (under CPU starvation one agent can lag hundreds of
+    rounds; counting only on-time payloads called it dead while it was publishing)."""
+    from agents.graph import load_graph
+    from agents.node import AgentNode
+    from agents.swarm_config import SwarmConfig
+    from bus.wire import WireError
+
+    swarm = SwarmConfig(run="lag", hub="tcp/127.0.0.1:7447", robust=True, msg_wait=0.01, faults="drop=0.1").validate()
+    node = AgentNode(0, load_graph("complete", 3), swarm)
+    node.heard = {1: 0.0, 2: 0.0}  # last heard long ago: both silent by now
+    assert node.silent([1, 2]) == [1, 2]
+    node.round_at = (0, 50)
+    z = torch.zeros(4, 10, dtype=torch.float64)
+    old = {"sender": 1, "batch": 0, "round": 7, "sigma_y": z, "sigma_z": torch.ones(4, 1, dtype=torch.float64),
+           "max": z, "min": z, "complete": False, "done": False, "converged": False, "spread": 1.0}
+    with pytest.raises(WireError, match="older than round 50"):
+        node._on_consensus(old)
+    assert node.silent([1, 2]) == [2]
+    node._expect, node.consumed = (0, 4), 3
+    with pytest.raises(WireError, match="already taken"):
+        node._on_msg({"sender": 2, "batch": 0, "step": 2, "message": torch.zeros(4, 12)})
+    assert node.silent([1, 2]) == []
+
+
 def _summary(path: Path) -> dict:
     return json.loads(path.read_text())
 
