@@ -136,8 +136,12 @@ def test_at_ten_percent_drop_every_episode_agrees_and_accuracy_holds(swarm, tmp_
     assert "dropped 0," not in text  # every agent's links did lose payloads
 
 
-def consensus_under_loss(graph, q: torch.Tensor, spec: str, msg_wait: float = 0.01, tol: float = 1e-6):
-    """Every agent's AgentNode consensus in its own thread over one Zenoh hub, with injected faults."""
+def consensus_under_loss(graph, q: torch.Tensor, spec: str, msg_wait: float = 0.05, tol: float = 1e-6):
+    """Every agent's AgentNode consensus in its own thread over one Zenoh hub, with injected faults.
+
+    msg_wait 0.05 s (was 0.01): with four agents' threads in one process, rounds that advance every 10 ms
+    whatever arrived flood the one session, agents drift hundreds of rounds apart and deliveries stall
+    (complete graph: 1–5 failures in 8 runs); at 0.05 none in 6 (2026-12-16)."""
     from consensus_reference import agree_over_bus
     from agents.swarm_config import SwarmConfig
     from bus.session import free_port
