@@ -64,12 +64,12 @@ class WindowConv2d(nn.Conv2d):
     """nn.Conv2d (same parameters, same result) that runs as one matmul on small windows.
 
     A convolution of a fixed-size input is a linear map; on an f×f window with f ≤ 4 its dense
-    matrix (built by convolving the identity basis, which autograd differentiates) is faster than
-    mkldnn's convolution, whose backward pass costs ~1.5 ms per call here on a few thousand 4×4
-    windows. Larger inputs use the ordinary convolution. Where no gradient can reach the weights
-    (stage 2 freezes them; evaluation and the agents run without autograd) the matrix is built once
-    per weights version and reused: building it is itself a convolution (~0.25 ms), paid once per
-    step otherwise.
+    matrix is faster than mkldnn's convolution, whose backward pass costs ~1.5 ms per call here on
+    a few thousand 4×4 windows. Each entry of the matrix is one kernel tap or zero, so the matrix is
+    a gather of the weights through an index map built once per input shape (autograd
+    differentiates the gather). Larger inputs, and paddings other than zeros, use the ordinary
+    convolution. Where no gradient can reach the weights (stage 2 freezes them; evaluation and the
+    agents run without autograd) the matrix is built once per weights version and reused.
     """
 
     dense_limit = 256  # C·H·W up to which the dense matrix is used
@@ -92,16 +92,34 @@ class WindowConv2d(nn.Conv2d):
         return built
 
     def _build(self, channels: int, height: int, width: int, dtype: torch.dtype, device: torch.device):
+        # every entry of the matrix is one kernel tap or zero, so it is a gather of the weights through a
+        # fixed index map: one gather forward and one index_add backward, where convolving the identity
+        # basis took a convolution forward and one backward (2.5 ms of a stage-1 update at batch 32)
+        taps, (out_h, out_w) = self._taps(channels, height, width, device)
+        weights = torch.cat([self.weight.new_zeros(1), self.weight.reshape(-1)])
+        matrix = weights.index_select(0, taps).view(channels * height * width, -1).to(dtype)
+        return matrix, self.bias.repeat_interleave(out_h * out_w), (out_h, out_w)
+
+    def _taps(self, channels: int, height: int, width: int, device: torch.device):
+        """(flat index map into [0, weight...], (H', W')): built once per input shape by convolving the
+        identity basis with the weights' positions 1..K (exact in float64; 0 where no tap reaches)."""
+        key = (channels, height, width, device)
+        cached = getattr(self, "_tap_map", None)
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
         size = channels * height * width
-        basis = torch.eye(size, dtype=dtype, device=device).view(size, channels, height, width)
-        matrix = F.conv2d(basis, self.weight, None, self.stride, self.padding)  # (size, O, H', W')
-        out_h, out_w = matrix.shape[2:]
-        return matrix.reshape(size, -1), self.bias.repeat_interleave(out_h * out_w), (out_h, out_w)
+        with torch.inference_mode(False), torch.no_grad():
+            basis = torch.eye(size, dtype=torch.float64, device=device).view(size, channels, height, width)
+            ids = torch.arange(1, self.weight.numel() + 1, dtype=torch.float64, device=device).view(self.weight.shape)
+            taps = F.conv2d(basis, ids, None, self.stride, self.padding, self.dilation, self.groups)
+        out_hw = tuple(taps.shape[2:])
+        self._tap_map = (key, taps.round().long().reshape(-1), out_hw)
+        return self._tap_map[1], out_hw
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         rows, channels, height, width = x.shape
         size = channels * height * width
-        if size > self.dense_limit:
+        if size > self.dense_limit or self.padding_mode != "zeros":  # other paddings reach one input twice
             return super().forward(x)
         matrix, bias, (out_h, out_w) = self.dense(channels, height, width, x.dtype, x.device)
         out = torch.addmm(bias, x.reshape(rows, size), matrix)

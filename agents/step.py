@@ -52,17 +52,21 @@ def perception_trains(net: AgentNet) -> bool:
     return torch.is_grad_enabled() and any(p.requires_grad for p in net.parameters_of(PERCEPTION_MODULES))
 
 
-def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool = True) -> torch.Tensor:
+def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool = True,
+             trains: bool | None = None) -> torch.Tensor:
     """The pose-only part of a step: b and λ, already projected onto the LSTM gates.
 
     obs (rows, C, f, f), normalised pose (rows, 2) -> (rows, 4n), or (rows, 8n) with the decision
     cell's gates too. Only this part depends on the observation, so a driver that knows the poses
-    in advance (random walks, replay) computes it for all T steps in one batch.
+    in advance (random walks, replay) computes it for all T steps in one batch. `trains` is
+    perception_trains(net) when the caller knows it (a scan of the parameters: a driver's time
+    loop asks once, not twice per step).
     """
     b_lam = torch.cat([net.features(obs), net.pose(pose)], dim=1)
     if not decide:
         return F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
-    if torch.is_grad_enabled() and not perception_trains(net):  # only the decision half can carry a gradient
+    trains = perception_trains(net) if trains is None else trains
+    if torch.is_grad_enabled() and not trains:  # only the decision half can carry a gradient
         with torch.no_grad():
             belief = F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
         return torch.cat([belief, F.linear(b_lam, net.decision.percept_weight, net.decision.bias)], dim=1)
@@ -89,12 +93,14 @@ def step(
     mix: torch.Tensor,
     decide: bool = True,
     send: bool = True,
+    trains: bool | None = None,
 ) -> StepOut:
     """Advance every row by one step. `decide=False` skips the decision cell (random walks);
-    `send=False` skips the message (the last step's message has no reader) and returns None."""
+    `send=False` skips the message (the last step's message has no reader) and returns None;
+    `trains` as in perceive()."""
     four_n = 4 * net.cfg.hidden
     belief_percept = percept[:, :four_n]
-    if not perception_trains(net):  # the belief chain: constants to what trains (see perception_trains)
+    if not (perception_trains(net) if trains is None else trains):  # the belief chain: constants to what trains
         belief_percept = belief_percept.detach()
     dbar = mix_messages(net, inbox, mix)
     h, c = net.belief(belief_percept, dbar, state.h, state.c)

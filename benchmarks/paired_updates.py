@@ -19,7 +19,7 @@ import time
 import torch
 
 from deploy.cli import add_config_flags, config_from_args
-from train_throughput import OPTIONS, maic_update, plain_update
+from train_throughput import IMAGES, OPTIONS, maic_update, plain_update
 
 
 def quantile(values: list[float], q: float) -> float:
@@ -31,10 +31,11 @@ def main() -> None:
     add_config_flags(parser, only=OPTIONS)
     parser.add_argument("--stage", type=int, choices=(1, 2), default=1)
     parser.add_argument("--updates", type=int, default=60, help="updates of each, alternated")
+    parser.add_argument("--images", choices=IMAGES, default="random", help="as in train_throughput.py")
     args = parser.parse_args()
     cfg = config_from_args(args)
     torch.set_num_threads(max(1, cfg.threads or 1))
-    runs = {"maic": maic_update(cfg, args.stage), "plain": plain_update(cfg, args.stage)}
+    runs = {"maic": maic_update(cfg, args.stage, images=args.images), "plain": plain_update(cfg, args.stage, args.images)}
     for update in runs.values():  # warm-up
         for _ in range(3):
             update()
@@ -49,7 +50,7 @@ def main() -> None:
     print(json.dumps({
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "horizon": cfg.horizon, "rollouts": cfg.rollouts,
         "batch_size": cfg.batch_size, "threads": torch.get_num_threads(), "policy_trains": cfg.policy_trains,
-        "updates": args.updates, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "images": args.images, "updates": args.updates, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "maic_ms_median": round(med["maic"], 2), "plain_ms_median": round(med["plain"], 2),
         "maic_ms_p20": round(p20["maic"], 2), "plain_ms_p20": round(p20["plain"], 2),
         "speedup_over_plain_median": round(med["plain"] / med["maic"], 3),

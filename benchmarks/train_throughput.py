@@ -27,10 +27,10 @@ from learner.rollout import rollout
 from learner.config import TrainConfig
 from learner.distributed import SINGLE, Group, from_environment, launch
 from learner.train import make_optimizer, prepare
-from agents.data import ImageSet
+from agents.data import ImageSet, load_configured
 
 OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_size", "layout", "hidden", "message",
-           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains")
+           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir")
 
 
 def device_sync(device: str):
@@ -69,11 +69,26 @@ def timed(update, batches: int, repeats: int, sync=lambda: None) -> float:
     return best
 
 
-def maic_update(cfg, stage: int, group: Group = SINGLE):
+IMAGES = ("random", "mnist")
+
+
+def image_set(kind: str, count: int, gen: torch.Generator, cfg=None) -> ImageSet:
+    """What the updates train on: `count` random images of MNIST's shape (no dataset needed, no
+    window alike across images), or `count` images drawn from MNIST's training split (the data dir
+    of --data-dir / MAIC_DATA_DIR), whose blank border perceive_rows shares across images."""
+    if kind == "random":
+        return ImageSet(torch.rand(count, 1, 28, 28, generator=gen), torch.randint(0, 10, (count,), generator=gen), 10, "random")
+    if kind != "mnist":
+        raise ValueError(f"--images {kind!r}: one of {IMAGES}")
+    full = load_configured(TrainConfig(dataset="mnist", data_dir=getattr(cfg, "data_dir", "")), True)
+    pick = torch.randperm(len(full.labels), generator=gen)[:count]
+    return ImageSet(full.images[pick], full.labels[pick], full.classes, "mnist")
+
+
+def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random"):
     """maic's own update (learner/train.py's operations) on this process's share of a batch."""
     gen = torch.Generator().manual_seed(0)
-    fake = ImageSet(torch.rand(cfg.batch_size * 4, 1, 28, 28, generator=gen),
-                    torch.randint(0, 10, (cfg.batch_size * 4,), generator=gen), 10, "random")
+    fake = image_set(images, cfg.batch_size * 4, gen, cfg)
     run = prepare(cfg, fake, fake)
     net, wcfg = run.net, cfg.world_config()
     opt = make_optimizer(net, stage, cfg)
@@ -98,13 +113,14 @@ def maic_update(cfg, stage: int, group: Group = SINGLE):
     return update
 
 
-def plain_update(cfg, stage: int):
+def plain_update(cfg, stage: int, images: str = "random"):
     """benchmarks/plain_reference.py's update, same sizes and batch."""
     import plain_reference as plain
 
     gen = torch.Generator().manual_seed(0)
     net, opt = plain.make(cfg.window, stage, hidden=cfg.hidden, message=cfg.message, conv1=cfg.conv1, conv2=cfg.conv2)
-    images, labels = torch.rand(cfg.batch_size, 1, 28, 28, generator=gen), torch.randint(0, 10, (cfg.batch_size,), generator=gen)
+    batch = image_set(images, cfg.batch_size, gen, cfg)
+    images, labels = batch.images, batch.labels
     mix = torch.full((cfg.agents, cfg.agents), 1.0 / cfg.agents)
     wcfg = cfg.world_config()
     B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
@@ -119,12 +135,12 @@ def flops_of(update) -> int:
     return counter.get_total_flops()
 
 
-def measure(config: dict, stage: int, batches: int, repeats: int, out: dict) -> None:
+def measure(config: dict, stage: int, batches: int, repeats: int, out: dict, images: str = "random") -> None:
     """In each process of the group (or alone): time maic's update; rank 0 fills `out`."""
     cfg = TrainConfig.from_dict(config)
     group = from_environment(cfg.device) or SINGLE
     torch.set_num_threads(max(1, cfg.threads))
-    update = maic_update(cfg, stage, group)
+    update = maic_update(cfg, stage, group, images)
     flops = flops_of(update) * group.size  # every process does its share
     sync = device_sync(cfg.device)
     best = timed(update, batches, repeats, lambda: (sync(), group.barrier()))
@@ -142,6 +158,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed blocks; the best counts")
     parser.add_argument("--nproc", type=int, default=1, help="data-parallel processes (learner/distributed.py), --threads each")
     parser.add_argument("--plain", action="store_true", help="also time benchmarks/plain_reference.py in the same run")
+    parser.add_argument("--images", choices=IMAGES, default="random",
+                        help="random images of MNIST's shape (no dataset), or MNIST's own (its blank border is shared)")
     args = parser.parse_args()
     cfg = config_from_args(args)
     threads = cfg.threads or torch.get_num_threads()
@@ -152,11 +170,11 @@ def main() -> None:
         "horizon": cfg.horizon, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size, "conv": [cfg.conv1, cfg.conv2],
         "nproc": args.nproc, "threads": threads, "peak_matmul_gflop_s": round(peak / 1e9, 1),
         "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
-        "policy_trains": cfg.policy_trains, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "policy_trains": cfg.policy_trains, "images": args.images, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     if args.plain:
         torch.set_num_threads(threads * args.nproc)  # the same cores the maic run gets
-        update = plain_update(cfg, args.stage)
+        update = plain_update(cfg, args.stage, args.images)
         flops = flops_of(update)
         best = timed(update, args.batches, args.repeats)
         out.update(plain_images_per_s=round(cfg.batch_size / best, 1), plain_threads=threads * args.nproc,
@@ -165,10 +183,10 @@ def main() -> None:
         import multiprocessing
 
         shared = multiprocessing.Manager().dict()
-        launch(args.nproc, measure, cfg.to_dict(), args.stage, args.batches, args.repeats, shared)
+        launch(args.nproc, measure, cfg.to_dict(), args.stage, args.batches, args.repeats, shared, args.images)
         out.update(dict(shared))
     else:
-        measure(cfg.to_dict(), args.stage, args.batches, args.repeats, out)
+        measure(cfg.to_dict(), args.stage, args.batches, args.repeats, out, args.images)
     out["fraction_of_peak"] = round(out["achieved_gflop_s"] * 1e9 / peak, 4)
     if args.plain:
         out["speedup_over_plain"] = round(out["images_per_s"] / out["plain_images_per_s"], 3)

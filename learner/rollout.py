@@ -50,13 +50,17 @@ def trajectory_poses(poses0: torch.Tensor, actions: torch.Tensor, cfg: WorldConf
 
 
 def perceive_rows(
-    net: AgentNet, images: torch.Tensor, image_index: torch.Tensor, poses: torch.Tensor, window: int, decide: bool
+    net: AgentNet, images: torch.Tensor, image_index: torch.Tensor, poses: torch.Tensor, window: int, decide: bool,
+    trains: bool | None = None,
 ) -> torch.Tensor:
-    """agents/step.perceive for every row, computed once per distinct (image, pose).
+    """agents/step.perceive for every row, computed once per distinct (window content, pose).
 
+    A percept depends only on the window's pixels and the pose, so rows that share both share it.
     Rollouts of one image revisit the same windows (all start at the same poses, and random walks
-    cross): at f=4, T=7, N_r=4 only 47% of the rows are distinct, at N_r=30 only 14%, so the
-    feature CNN and the gate projection run on the distinct rows and are gathered back.
+    cross): at f=4, T=7, N_r=4 only 47% of the rows are distinct (image, pose) pairs, at N_r=30
+    only 14%. Uniform windows (every pixel equal: MNIST's blank border) look alike across images
+    too: they are 37% of those distinct pairs on MNIST at f=4, T=7, N_r=4 (`uniform_windows`).
+    The feature CNN and the gate projection run on the distinct rows and are gathered back.
     """
     _, _, H, W = images.shape
     key = (image_index * H + poses[:, 0]) * W + poses[:, 1]
@@ -64,11 +68,60 @@ def perceive_rows(
     d_image, d_flat = distinct // (H * W), distinct % (H * W)
     d_pose = torch.stack([d_flat // W, d_flat % W], dim=1)
     obs = world.observe(images, d_image, d_pose, window)
-    percept = agent_step.perceive(net, obs, world.normalise_pose(d_pose, H, W, window), decide)
-    return percept.index_select(0, inverse)  # backward is one index_add, not index_put
+    alike = uniform_windows(obs, d_pose)
+    if alike is not None:  # one row per distinct (uniform content, pose); `rep` picks one of its rows
+        groups, regroup = alike
+        rep = torch.zeros(groups, dtype=torch.long, device=obs.device).scatter_(
+            0, regroup, torch.arange(len(regroup), device=obs.device))
+        obs, d_pose, inverse = obs[rep], d_pose[rep], regroup[inverse]
+    percept = agent_step.perceive(net, obs, world.normalise_pose(d_pose, H, W, window), decide, trains)
+    return gather_rows(percept, inverse)
 
 
-def _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide, send) -> agent_step.StepOut:
+class _GatherRows(torch.autograd.Function):
+    """src.index_select(0, index) whose backward is one index_add_: index_select's own backward
+    expands the index to the gradient's shape and scatters (1.3 ms against 0.4 ms for 1,792 × 256)."""
+
+    @staticmethod
+    def forward(ctx, src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(index)
+        ctx.rows = src.shape[0]
+        return src.index_select(0, index)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (index,) = ctx.saved_tensors
+        return grad.new_zeros((ctx.rows, *grad.shape[1:])).index_add_(0, index, grad), None
+
+
+def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Rows `index` of `src`, differentiable in src (see _GatherRows)."""
+    if torch.is_grad_enabled() and src.requires_grad:
+        return _GatherRows.apply(src, index)
+    return src.index_select(0, index)
+
+
+def uniform_windows(obs: torch.Tensor, pose: torch.Tensor) -> tuple[int, torch.Tensor] | None:
+    """Rows of `obs` (rows, C, f, f) grouped so that uniform windows (each channel one value) with
+    the same values and pose share a group and every other row is its own: (groups, group of each
+    row), or None when no two rows merge. Rows with equal windows and poses have equal percepts."""
+    rows, channels = obs.shape[:2]
+    flat = obs.reshape(rows, channels, -1)
+    uniform = (flat == flat[:, :, :1]).all(dim=2).all(dim=1)
+    u_rows = uniform.nonzero().squeeze(1)
+    if len(u_rows) < 2:
+        return None
+    signature = torch.cat([flat[u_rows, :, 0], pose[u_rows].to(flat.dtype)], dim=1)  # exact: poses < 2^24
+    kinds, u_group = torch.unique(signature, dim=0, return_inverse=True)
+    if len(kinds) == len(u_rows):
+        return None
+    group = torch.arange(rows, device=obs.device)
+    group[u_rows] = rows + u_group
+    ids, regroup = torch.unique(group, return_inverse=True)
+    return len(ids), regroup
+
+
+def _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide, send, trains) -> agent_step.StepOut:
     """Step 0 of rollouts that start from the same poses: identical for all R rollouts of an image
     (same window, zero state, zero inbox), so it is computed once per image and expanded; the
     expansion's backward sums the R rollouts' gradients, as the R separate copies would."""
@@ -82,7 +135,7 @@ def _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide, send) -
         return x.view(B, 1, N, *x.shape[1:]).expand(B, R, N, *x.shape[1:]).reshape(B * R * N, *x.shape[1:])
 
     small = agent_step.step(net, agent_step.AgentState(*map(first, state)), first(percept), inbox[::R], mix,
-                            decide=decide, send=send)
+                            decide=decide, send=send, trains=trains)
     return agent_step.StepOut(agent_step.AgentState(*map(expand, small.state)), expand(small.message), expand(small.logits))
 
 
@@ -117,6 +170,7 @@ def rollout(
     pose = poses0.reshape(rows, 2)
     hidden, n_m = net.cfg.hidden, net.cfg.message
 
+    trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
     if policy == "uniform" and actions is None:
@@ -125,7 +179,7 @@ def rollout(
         if actions is None or actions.shape != (T - 1, B, R, N):
             raise ValueError(f"replay needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")
         all_poses = trajectory_poses(pose, actions.reshape(T - 1, rows), cfg, H, W)  # (T, rows, 2)
-        percepts = perceive_rows(net, images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f, decide)
+        percepts = perceive_rows(net, images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f, decide, trains)
         percepts = percepts.view(T, rows, -1).unbind(0)  # one backward stack, not T zero-filled selects
 
     state = agent_step.initial_state(rows, hidden, device)
@@ -136,13 +190,13 @@ def rollout(
         if known:
             percept = percepts[t]
         else:
-            percept = perceive_rows(net, images, image_index, pose, f, decide)
+            percept = perceive_rows(net, images, image_index, pose, f, decide, trains)
         last = t == T - 1
         send = (communicate and not last) or record_messages
         if t == 0 and R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0)):
-            out = _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide and not last, send)
+            out = _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide and not last, send, trains)
         else:
-            out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=send)
+            out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=send, trains=trains)
         state = out.state
         if communicate and not last:
             inbox = out.message.view(G, N, n_m)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from agents import step as agent_step
 from agents import world
@@ -233,11 +234,29 @@ def test_window_conv_equals_conv2d_in_value_and_gradient(channels, out, f):
     x = torch.randn(7, channels, f, f)
     got = conv(x)
     want = F.conv2d(x, conv.weight, conv.bias, padding=1)
+    _same_in_value_and_gradient(got, want, conv)
+
+
+@pytest.mark.parametrize("kwargs", [dict(stride=2, padding=1), dict(padding=2, dilation=2), dict(padding=1, groups=2),
+                                    dict(padding=0, kernel_size=2), dict(padding=1, padding_mode="circular")])
+def test_window_conv_equals_conv2d_for_other_strides_dilations_groups_and_paddings(kwargs):
+    from agents.net import WindowConv2d
+
+    torch.manual_seed(3)
+    conv = WindowConv2d(4, 6, kwargs.pop("kernel_size", 3), **kwargs)
+    ref = nn.Conv2d(4, 6, conv.kernel_size, **kwargs)
+    ref.load_state_dict(conv.state_dict())
+    x = torch.randn(5, 4, 4, 4)
+    _same_in_value_and_gradient(conv(x), ref(x), conv, ref)
+
+
+def _same_in_value_and_gradient(got, want, conv, ref=None):
+    ref = ref or conv
     assert got.shape == want.shape
     assert torch.allclose(got, want, atol=1e-5)
     probe = torch.randn_like(want)
     g_got = torch.autograd.grad((got * probe).sum(), (conv.weight, conv.bias))
-    g_want = torch.autograd.grad((want * probe).sum(), (conv.weight, conv.bias))
+    g_want = torch.autograd.grad((want * probe).sum(), (ref.weight, ref.bias))
     for a, b in zip(g_got, g_want):
         assert torch.allclose(a, b, atol=1e-4)
 

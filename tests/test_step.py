@@ -176,3 +176,84 @@ def test_agent_process_loop_matches_the_vectorized_rollout(spec, n, policy):
     # messages matter here: without them the per-agent q would differ
     vec_off = rollout(net, images, poses0, mix, cfg, "replay", actions=vec.actions, communicate=False)
     assert not torch.allclose(vec_off.q, vec.q, **TOL)
+
+
+def _bordered_images(B, C, g):
+    """Images with a blank border, a uniform grey block and random pixels: windows that are alike
+    across images (blank, grey) and windows that are not."""
+    images = torch.zeros(B, C, H, W)
+    images[:, :, 3:9, 2:8] = torch.rand(B, C, 6, 6, generator=g)
+    images[0, :, 0:4, 6:10] = 0.5  # uniform, but only in image 0
+    images[1:, :, 8:12, 0:4] = 0.5
+    images[:, 1, 8:12, 6:10] = 0.25  # uniform per channel, the channels differ
+    return images
+
+
+@pytest.mark.parametrize("decide", [False, True])
+def test_perceive_rows_shares_uniform_windows_across_images_exactly(decide):
+    """perceive_rows computes one percept per distinct (content, pose): the same values and gradients
+    as perceiving every row by itself, with blank windows of different images merged."""
+    from learner.rollout import perceive_rows, uniform_windows
+
+    torch.manual_seed(0)
+    net = AgentNet(MODEL)
+    g = torch.Generator().manual_seed(5)
+    B, rows = 4, 300
+    images = _bordered_images(B, MODEL.channels, g)
+    index = torch.randint(0, B, (rows,), generator=g)
+    poses = world.initial_poses("random", rows, 1, H, W, MODEL.window, g).view(rows, 2)
+    obs = world.observe(images, index, poses, MODEL.window)
+    groups, regroup = uniform_windows(obs, poses)
+    # rows merge exactly when their windows are uniform, equal and at the same pose
+    same = regroup[:, None] == regroup[None, :]
+    flat = obs.reshape(rows, -1)
+    uniform = (obs.reshape(rows, MODEL.channels, -1) == obs.reshape(rows, MODEL.channels, -1)[:, :, :1]).all(2).all(1)
+    alike = (flat[:, None] == flat[None, :]).all(2) & (poses[:, None] == poses[None, :]).all(2) & uniform[:, None]
+    assert torch.equal(same, alike | torch.eye(rows, dtype=torch.bool))
+    assert groups == len(torch.unique(regroup)) and groups < rows
+    merged_across_images = same & (index[:, None] != index[None, :])
+    assert merged_across_images.any()  # the blank border of different images is one percept
+
+    def both():
+        fast = perceive_rows(net, images, index, poses, MODEL.window, decide)
+        slow = agent_step.perceive(net, obs, world.normalise_pose(poses, H, W, MODEL.window), decide)
+        return fast, slow
+
+    fast, slow = both()
+    assert torch.allclose(fast, slow, **TOL)
+    weights = torch.randn(slow.shape, generator=g)
+    grads = []
+    for out in both():
+        net.zero_grad()
+        (out * weights).sum().backward()
+        grads.append([p.grad.clone() for p in net.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 0
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_uniform_windows_merges_nothing_in_random_images():
+    from learner.rollout import uniform_windows
+
+    g = torch.Generator().manual_seed(1)
+    obs = torch.rand(50, 2, 4, 4, generator=g)
+    assert uniform_windows(obs, torch.zeros(50, 2, dtype=torch.long)) is None
+    blank = torch.zeros(50, 2, 4, 4)
+    poses = torch.stack([torch.arange(50) % 5, torch.zeros(50, dtype=torch.long)], dim=1)
+    groups, regroup = uniform_windows(blank, poses)
+    assert groups == 5 and torch.equal(regroup, torch.arange(50) % 5)
+
+
+def test_gather_rows_equals_index_select_in_value_and_gradient():
+    from learner.rollout import gather_rows
+
+    g = torch.Generator().manual_seed(2)
+    src = torch.randn(7, 3, generator=g, requires_grad=True)
+    index = torch.tensor([0, 3, 3, 6, 1, 3, 0])
+    probe = torch.randn(7, 3, generator=g)
+    got, want = gather_rows(src, index), src.index_select(0, index)
+    assert torch.equal(got, want)
+    (g_got,) = torch.autograd.grad((got * probe).sum(), src)
+    (g_want,) = torch.autograd.grad((want * probe).sum(), src)
+    assert torch.allclose(g_got, g_want, atol=1e-6)
+    assert not g_got[[2, 4, 5]].any() and g_got[3].abs().sum() > 0  # rows never gathered get none
