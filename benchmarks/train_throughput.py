@@ -8,7 +8,9 @@ timed blocks of --batches updates each, so a busy neighbour process inflates it 
     python benchmarks/train_throughput.py ... --threads 1 --nproc 2 --plain   # data-parallel, vs the plain reference
 
 `--nproc P` runs P data-parallel processes of --threads threads each (learner/distributed.py);
-`--plain` times benchmarks/plain_reference.py in the same run on the same number of cores.
+`--plain` times benchmarks/plain_reference.py in the same run on the same number of cores;
+`--images mnist` trains on MNIST's own images (the data dir) instead of random ones, so that what
+depends on the content (uniform windows share a percept: learner/rollout.py) shows.
 """
 from __future__ import annotations
 

@@ -32,3 +32,23 @@ def test_train_throughput_reports_the_run_it_measured():
     row = _run("train_throughput.py", "--stage", "1", "--policy-trains", "all", "--batches", "2", "--repeats", "1", "--plain")
     assert row["policy_trains"] == "all" and row["when"].endswith("UTC")
     assert row["images_per_s"] > 0 and row["plain_images_per_s"] > 0 and 0 < row["fraction_of_peak"] < 1
+
+
+def test_train_throughput_on_mnist_images_says_so(mnist_dir):
+    row = _run("train_throughput.py", "--images", "mnist", "--data-dir", str(mnist_dir), "--batches", "2", "--repeats", "1")
+    assert row["images"] == "mnist" and row["images_per_s"] > 0
+
+
+def test_benchmark_images_are_mnist_or_random(mnist_dir):
+    import torch
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from train_throughput import image_set
+    from learner.config import TrainConfig
+
+    mnist = image_set("mnist", 16, torch.Generator().manual_seed(0), TrainConfig(data_dir=str(mnist_dir)))
+    assert mnist.images.shape == (16, 1, 28, 28) and (mnist.images == 0).float().mean() > 0.5  # the blank border
+    rand = image_set("random", 16, torch.Generator().manual_seed(0))
+    assert rand.images.shape == (16, 1, 28, 28) and not (rand.images == 0).any()
+    with pytest.raises(ValueError, match="--images"):
+        image_set("cifar", 4, torch.Generator())
