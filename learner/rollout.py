@@ -69,10 +69,10 @@ def perceive_rows(
     d_pose = torch.stack([d_flat // W, d_flat % W], dim=1)
     obs = world.observe(images, d_image, d_pose, window)
     alike = uniform_windows(obs, d_pose)
-    if alike is not None:  # one row per distinct (uniform content, pose); `rep` picks one of its rows
+    if alike is not None:  # one row per distinct (uniform content, pose); `rep` is its first row
         groups, regroup = alike
-        rep = torch.zeros(groups, dtype=torch.long, device=obs.device).scatter_(
-            0, regroup, torch.arange(len(regroup), device=obs.device))
+        rep = torch.zeros(groups, dtype=torch.long, device=obs.device).scatter_reduce(
+            0, regroup, torch.arange(len(regroup), device=obs.device), "amin", include_self=False)
         obs, d_pose, inverse = obs[rep], d_pose[rep], regroup[inverse]
     percept = agent_step.perceive(net, obs, world.normalise_pose(d_pose, H, W, window), decide, trains)
     return gather_rows(percept, inverse)
