@@ -15,6 +15,7 @@ depends on the content (uniform windows share a percept: learner/rollout.py) sho
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
 import time
@@ -74,6 +75,12 @@ def timed(update, batches: int, repeats: int, sync=lambda: None) -> float:
 IMAGES = ("random", "mnist")
 
 
+@functools.lru_cache(maxsize=1)
+def _mnist_train(data_dir: str) -> ImageSet:
+    """MNIST's training split, read once per process (maic's and the plain update's images both come from it)."""
+    return load_configured(TrainConfig(dataset="mnist", data_dir=data_dir), True)
+
+
 def image_set(kind: str, count: int, gen: torch.Generator, cfg=None) -> ImageSet:
     """What the updates train on: `count` random images of MNIST's shape (no dataset needed, no
     window alike across images), or `count` images drawn from MNIST's training split (the data dir
@@ -82,7 +89,7 @@ def image_set(kind: str, count: int, gen: torch.Generator, cfg=None) -> ImageSet
         return ImageSet(torch.rand(count, 1, 28, 28, generator=gen), torch.randint(0, 10, (count,), generator=gen), 10, "random")
     if kind != "mnist":
         raise ValueError(f"--images {kind!r}: one of {IMAGES}")
-    full = load_configured(TrainConfig(dataset="mnist", data_dir=getattr(cfg, "data_dir", "")), True)
+    full = _mnist_train(getattr(cfg, "data_dir", ""))
     pick = torch.randperm(len(full.labels), generator=gen)[:count]
     return ImageSet(full.images[pick], full.labels[pick], full.classes, "mnist")
 
