@@ -33,7 +33,7 @@ from learner.train import make_optimizer, prepare
 from agents.data import ImageSet, load_configured
 
 OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_size", "layout", "hidden", "message",
-           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir")
+           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir", "gradient_sum")
 
 
 def device_sync(device: str):
@@ -147,7 +147,7 @@ def flops_of(update) -> int:
 def measure(config: dict, stage: int, batches: int, repeats: int, out: dict, images: str = "random") -> None:
     """In each process of the group (or alone): time maic's update; rank 0 fills `out`."""
     cfg = TrainConfig.from_dict(config)
-    group = from_environment(cfg.device) or SINGLE
+    group = from_environment(cfg.device, cfg.gradient_sum) or SINGLE
     torch.set_num_threads(max(1, cfg.threads))
     update = maic_update(cfg, stage, group, images)
     flops = flops_of(update) * group.size  # every process does its share
@@ -177,7 +177,7 @@ def main() -> None:
     out = {
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "stride": cfg.stride or cfg.window,
         "horizon": cfg.horizon, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size, "conv": [cfg.conv1, cfg.conv2],
-        "nproc": args.nproc, "threads": threads, "peak_matmul_gflop_s": round(peak / 1e9, 1),
+        "nproc": args.nproc, "gradient_sum": cfg.gradient_sum if args.nproc > 1 else None, "threads": threads, "peak_matmul_gflop_s": round(peak / 1e9, 1),
         "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
         "policy_trains": cfg.policy_trains, "images": args.images, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }

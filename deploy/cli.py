@@ -105,7 +105,7 @@ def train_process(config: dict, resume: bool) -> Path | None:
     from learner.train import train
 
     cfg = TrainConfig.from_dict(config)
-    group = from_environment(cfg.device) or SINGLE
+    group = from_environment(cfg.device, cfg.gradient_sum) or SINGLE
     cfg.device = device_of(group, cfg.device)
     if group.size > 1 and cfg.threads == 0:  # P processes share the cores instead of each taking all
         cfg.threads = max(1, (os.cpu_count() or 1) // group.size)

@@ -15,6 +15,7 @@ from agents.data import DATASETS, FILE_SOURCES
 from agents.graph import Graph, load_graph
 from agents.swarm_config import ConfigError, check_fields
 from agents.world import LAYOUTS, parse_layout
+from learner.distributed import GRADIENT_SUMS
 from learner.loss import REWARDS
 
 LR_SCHEDULES = ("constant", "cosine")
@@ -63,6 +64,7 @@ class TrainConfig(DictConfig):
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0 = all cores)", "group": "training", "min": 0})
     device: str = field(default="cpu", metadata={"help": "torch device: cpu or cuda", "group": "training"})
     nproc: int = field(default=1, metadata={"help": "data-parallel processes sharing each batch (torch.distributed: gloo on cpu, nccl on cuda; torchrun sets its own)", "group": "training", "min": 1})
+    gradient_sum: str = field(default="auto", metadata={"help": "how the --nproc processes sum gradients: shared-memory (one host: each writes its row, one barrier, each adds the rows), all-reduce (gloo/nccl), or auto (shared memory for CPU processes that all see /dev/shm, else all-reduce)", "group": "training", "choices": GRADIENT_SUMS})
     out: str = field(default="runs/latest", metadata={"help": "run folder: checkpoints, metrics, figures", "group": "training"})
     progress: bool = field(default=True, metadata={"help": "show progress bars", "group": "training"})
     tensorboard: bool = field(default=False, metadata={"help": "also write TensorBoard scalars into OUT/tensorboard/ (the tensorboard extra)", "group": "training"})

@@ -174,7 +174,7 @@ def resumed(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
     saved = TrainConfig.from_dict(state["config"])
     saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
     saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
-    saved.tensorboard, saved.nproc = cfg.tensorboard, cfg.nproc
+    saved.tensorboard, saved.nproc, saved.gradient_sum = cfg.tensorboard, cfg.nproc, cfg.gradient_sum
     return saved
 
 
@@ -191,7 +191,7 @@ def train(
     `group`: the data-parallel processes (default: torchrun's, if any, else this one alone); only
     its rank 0 evaluates and writes metrics, checkpoints and figures, and calls `on_epoch`."""
     # long because: resume, the stage switch and the per-epoch bookkeeping read best in one loop
-    group = group or from_environment(cfg.device) or SINGLE
+    group = group or from_environment(cfg.device, cfg.gradient_sum) or SINGLE
     main = group.main
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,83 @@
+"""The gradient sum through shared memory (learner/host_sum.py) against gloo's all-reduce.
+
+Each case spawns two real processes (learner/distributed.launch, gloo) that sum vectors and
+gradients both ways and write what they got; the checks run here.
+"""
+from __future__ import annotations
+
+import torch
+
+import learner.host_sum as host_sum
+from learner.distributed import Group, from_environment, launch
+
+
+def _params(rank: int) -> list[torch.nn.Parameter]:
+    """Three parameters: gradients on both ranks, on rank 1 only, on neither."""
+    params = [torch.nn.Parameter(torch.zeros(3, 4)), torch.nn.Parameter(torch.zeros(5)), torch.nn.Parameter(torch.zeros(2))]
+    gen = torch.Generator().manual_seed(10 + rank)
+    params[0].grad = torch.randn(3, 4, generator=gen)
+    if rank == 1:
+        params[1].grad = torch.randn(5, generator=gen)
+    return params
+
+
+def _sums(out: str, private_shm: bool) -> None:
+    if private_shm:  # as on two hosts: each process its own /dev/shm
+        import os
+        import tempfile
+
+        host_sum.SHM = type(host_sum.SHM)(tempfile.mkdtemp(prefix=f"shm{os.environ['RANK']}-"))
+    group = from_environment("cpu", "auto")
+    gloo = Group(group.rank, group.size)
+    got: dict = {"host": group.host is not None}
+    if group.host is not None:
+        vectors = []
+        for k in range(5):  # more calls than buffers: the two buffers alternate
+            v = torch.arange(7, dtype=torch.float32) * (k + 1) + 100 * group.rank
+            group.host.row(7).copy_(v)
+            vectors.append(group.host.sum())
+        got["vectors"] = vectors
+        group.host.row(3).copy_(torch.full((3,), 1.0 + group.rank))  # another size: a new buffer
+        got["resized"] = group.host.sum()
+    for name, g in (("grads_host", group), ("grads_gloo", gloo)):
+        params = _params(group.rank)
+        g.sum_gradients(params)
+        got[name] = [None if p.grad is None else p.grad.clone() for p in params]
+    try:
+        from_environment("cpu", "shared-memory")
+        got["insist"] = "joined"
+    except RuntimeError as e:
+        got["insist"] = str(e)
+    torch.save(got, f"{out}/{group.rank}.pt")
+
+
+def _run(tmp_path, private_shm: bool) -> list[dict]:
+    launch(2, _sums, str(tmp_path), private_shm)
+    return [torch.load(tmp_path / f"{r}.pt") for r in range(2)]
+
+
+def test_processes_of_one_host_sum_through_shared_memory(tmp_path):
+    before = set(host_sum.SHM.glob("maic-sum-*"))
+    got = _run(tmp_path, private_shm=False)
+    assert got[0]["host"] and got[1]["host"]
+    for k in range(5):
+        want = torch.arange(7, dtype=torch.float32) * (k + 1) * 2 + 100
+        assert torch.equal(got[0]["vectors"][k], want) and torch.equal(got[1]["vectors"][k], want)
+    assert torch.equal(got[0]["resized"], torch.full((3,), 3.0)) and torch.equal(got[1]["resized"], torch.full((3,), 3.0))
+    a, b = _params(0), _params(1)
+    for rank in range(2):
+        host, gloo = got[rank]["grads_host"], got[rank]["grads_gloo"]
+        assert torch.allclose(host[0], a[0].grad + b[0].grad) and torch.allclose(gloo[0], host[0])
+        assert torch.equal(host[1], b[1].grad) and torch.equal(gloo[1], b[1].grad)  # zeros counted for rank 0
+        assert host[2] is None and gloo[2] is None  # no gradient anywhere: none after the sum
+    assert all(torch.equal(x, y) for x, y in zip(got[0]["grads_host"][:2], got[1]["grads_host"][:2]))  # bit for bit
+    assert got[0]["insist"] == "joined"
+    assert set(host_sum.SHM.glob("maic-sum-*")) == before  # the buffers and probes are unlinked
+
+
+def test_processes_that_do_not_share_memory_fall_back_to_the_all_reduce(tmp_path):
+    got = _run(tmp_path, private_shm=True)
+    assert not got[0]["host"] and not got[1]["host"]
+    a, b = _params(0), _params(1)
+    assert torch.allclose(got[0]["grads_host"][0], a[0].grad + b[0].grad)  # "auto" still sums, over gloo
+    assert "do not share /dev/shm" in got[0]["insist"] and "do not share /dev/shm" in got[1]["insist"]
