@@ -8,7 +8,12 @@ timed blocks of --batches updates each, so a busy neighbour process inflates it 
     python benchmarks/train_throughput.py ... --threads 1 --nproc 2 --plain   # data-parallel, vs the plain reference
 
 `--nproc P` runs P data-parallel processes of --threads threads each (learner/distributed.py);
-`--plain` times benchmarks/plain_reference.py in the same run on the same number of cores;
+`--plain` times benchmarks/plain_reference.py in the same run on the same number of cores, its
+blocks alternated with maic's (speedup_over_plain: best block against best block;
+speedup_per_block_pair: the median over the pairs of neighbouring blocks);
+`--compile` runs the random walk through torch.compile (its compilation falls in the warm-up).
+The peak is a 2048² matmul on all the cores, measured after each of maic's blocks (the VM's speed
+drifts within minutes): fraction_of_peak is maic's best block against the best peak;
 `--images mnist` trains on MNIST's own images (the data dir) instead of random ones, so that what
 depends on the content (uniform windows share a percept: learner/rollout.py) shows.
 """
@@ -18,7 +23,9 @@ import argparse
 import functools
 import json
 import platform
+import statistics
 import time
+from dataclasses import replace
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -33,7 +40,7 @@ from learner.train import make_optimizer, prepare
 from agents.data import ImageSet, load_configured
 
 OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_size", "layout", "hidden", "message",
-           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir", "gradient_sum")
+           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir", "gradient_sum", "compile")
 
 
 def device_sync(device: str):
@@ -57,19 +64,21 @@ def peak_matmul_flops(size: int = 2048, reps: int = 10, device: str = "cpu") -> 
     return 2 * size**3 / best
 
 
+def block(update, batches: int, sync=lambda: None) -> float:
+    """Seconds per update over one block of `batches` updates."""
+    sync()
+    t = time.perf_counter()
+    for _ in range(batches):
+        update()
+    sync()
+    return (time.perf_counter() - t) / batches
+
+
 def timed(update, batches: int, repeats: int, sync=lambda: None) -> float:
     """Seconds per update: the best of `repeats` blocks of `batches` updates (after a warm-up)."""
     for _ in range(5):
         update()
-    best = float("inf")
-    for _ in range(repeats):
-        sync()
-        t = time.perf_counter()
-        for _ in range(batches):
-            update()
-        sync()
-        best = min(best, (time.perf_counter() - t) / batches)
-    return best
+    return min(block(update, batches, sync) for _ in range(repeats))
 
 
 IMAGES = ("random", "mnist")
@@ -112,7 +121,7 @@ def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random"):
     def update() -> None:
         idx = torch.randint(0, len(fake), (B,), generator=gen)[mine].to(cfg.device)
         p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)[mine].to(cfg.device)
-        out = rollout(net, images[idx], p0, run.mix, wcfg, policy, generator=moves)
+        out = rollout(net, images[idx], p0, run.mix, wcfg, policy, generator=moves, compile=cfg.compile)
         loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels[idx], cfg.reward), cfg.baseline)
         opt.zero_grad(set_to_none=True)
         (loss * (len(idx) / B)).backward()
@@ -144,18 +153,52 @@ def flops_of(update) -> int:
     return counter.get_total_flops()
 
 
-def measure(config: dict, stage: int, batches: int, repeats: int, out: dict, images: str = "random") -> None:
-    """In each process of the group (or alone): time maic's update; rank 0 fills `out`."""
+def measure(config: dict, stage: int, batches: int, repeats: int, out: dict, images: str = "random",
+            plain: bool = False) -> None:
+    """In each process of the group (or alone): time maic's update; rank 0 fills `out`. With `plain`,
+    rank 0 times the plain update between maic's blocks, alternated, on all the group's cores
+    (threads × P; the other processes wait at a barrier meanwhile), so both see the same machine."""
+    # long because: maic's and the plain update's blocks alternate in one loop, and both are reported
     cfg = TrainConfig.from_dict(config)
     group = from_environment(cfg.device, cfg.gradient_sum) or SINGLE
     torch.set_num_threads(max(1, cfg.threads))
     update = maic_update(cfg, stage, group, images)
-    flops = flops_of(update) * group.size  # every process does its share
+    # counted on an eager twin (FlopCounterMode is a dispatch mode, which torch.compile refuses): the same operations
+    counted = maic_update(replace(cfg, compile=False), stage, group, images) if cfg.compile else update
+    flops = flops_of(counted) * group.size  # every process does its share
     sync = device_sync(cfg.device)
-    best = timed(update, batches, repeats, lambda: (sync(), group.barrier()))
-    if group.main:
-        out.update(images_per_s=round(cfg.batch_size / best, 1), ms_per_update=round(best * 1e3, 2),
-                   model_gflop_per_update=round(flops / 1e9, 4), achieved_gflop_s=round(flops / best / 1e9, 2))
+    reference = plain_update(cfg, stage, images) if plain and group.main else None
+    all_cores = max(1, cfg.threads) * group.size
+    if reference is not None:
+        torch.set_num_threads(all_cores)
+        plain_flops = flops_of(reference)
+        for _ in range(5):
+            reference()
+        torch.set_num_threads(max(1, cfg.threads))
+    for _ in range(5):
+        update()
+    mine, theirs, peaks = [], [], []
+    for _ in range(repeats):
+        mine.append(block(update, batches, lambda: (sync(), group.barrier())))
+        if group.main:  # the plain update and the peak on all the group's cores, between maic's blocks
+            torch.set_num_threads(all_cores)
+            if reference is not None:
+                theirs.append(block(reference, batches))
+            peaks.append(peak_matmul_flops(reps=3, device=cfg.device))
+            torch.set_num_threads(max(1, cfg.threads))
+        group.barrier()
+    if not group.main:
+        return
+    best = min(mine)
+    out.update(images_per_s=round(cfg.batch_size / best, 1), ms_per_update=round(best * 1e3, 2),
+               model_gflop_per_update=round(flops / 1e9, 4), achieved_gflop_s=round(flops / best / 1e9, 2),
+               peak_matmul_gflop_s=round(max(peaks) / 1e9, 1),
+               fraction_of_peak=round(flops / best / max(peaks), 4))
+    if reference is not None:
+        out.update(plain_images_per_s=round(cfg.batch_size / min(theirs), 1), plain_threads=all_cores,
+                   plain_gflop_s=round(plain_flops / min(theirs) / 1e9, 2),
+                   speedup_over_plain=round(min(theirs) / best, 3),
+                   speedup_per_block_pair=round(statistics.median(p / m for p, m in zip(theirs, mine)), 3))
 
 
 def main() -> None:
@@ -173,32 +216,21 @@ def main() -> None:
     cfg = config_from_args(args)
     threads = cfg.threads or torch.get_num_threads()
     cfg.threads = threads
-    peak = peak_matmul_flops(device=cfg.device)
     out = {
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "stride": cfg.stride or cfg.window,
         "horizon": cfg.horizon, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size, "conv": [cfg.conv1, cfg.conv2],
-        "nproc": args.nproc, "gradient_sum": cfg.gradient_sum if args.nproc > 1 else None, "threads": threads, "peak_matmul_gflop_s": round(peak / 1e9, 1),
+        "nproc": args.nproc, "gradient_sum": cfg.gradient_sum if args.nproc > 1 else None, "threads": threads,
         "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
-        "policy_trains": cfg.policy_trains, "images": args.images, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "policy_trains": cfg.policy_trains, "compile": cfg.compile, "images": args.images, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
-    if args.plain:
-        torch.set_num_threads(threads * args.nproc)  # the same cores the maic run gets
-        update = plain_update(cfg, args.stage, args.images)
-        flops = flops_of(update)
-        best = timed(update, args.batches, args.repeats)
-        out.update(plain_images_per_s=round(cfg.batch_size / best, 1), plain_threads=threads * args.nproc,
-                   plain_gflop_s=round(flops / best / 1e9, 2))
     if args.nproc > 1:
         import multiprocessing
 
         shared = multiprocessing.Manager().dict()
-        launch(args.nproc, measure, cfg.to_dict(), args.stage, args.batches, args.repeats, shared, args.images)
+        launch(args.nproc, measure, cfg.to_dict(), args.stage, args.batches, args.repeats, shared, args.images, args.plain)
         out.update(dict(shared))
     else:
-        measure(cfg.to_dict(), args.stage, args.batches, args.repeats, out, args.images)
-    out["fraction_of_peak"] = round(out["achieved_gflop_s"] * 1e9 / peak, 4)
-    if args.plain:
-        out["speedup_over_plain"] = round(out["images_per_s"] / out["plain_images_per_s"], 3)
+        measure(cfg.to_dict(), args.stage, args.batches, args.repeats, out, args.images, args.plain)
     print(json.dumps(out))
 
 

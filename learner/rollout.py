@@ -139,6 +139,63 @@ def _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide, send, t
     return agent_step.StepOut(agent_step.AgentState(*map(expand, small.state)), expand(small.message), expand(small.logits))
 
 
+def _time_loop(net: AgentNet, percept_at, act, state: agent_step.AgentState, mix: torch.Tensor, T: int, B: int, R: int,
+               N: int, shared_first: bool, decide: bool, communicate: bool, record_messages: bool, trains: bool):
+    """The T steps of B·R episodes, in the order agents/episode.py runs them in an agent process:
+    percept_at(t) is step t's percept, act(t, logits) makes step t's move and returns (action, log π
+    of it or None). Every policy runs this one loop; the known-pose ones may run it compiled."""
+    G, n_m, device = B * R, net.cfg.message, state.h.device
+    inbox = agent_step.zero_inbox(G, N, n_m, device)
+    log_prob = torch.zeros(G * N, device=device)
+    taken, sent = [], []
+    for t in range(T):
+        percept = percept_at(t)
+        last = t == T - 1
+        send = (communicate and not last) or record_messages
+        if t == 0 and shared_first:
+            out = _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide and not last, send, trains)
+        else:
+            out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=send, trains=trains)
+        state = out.state
+        if communicate and not last:
+            inbox = out.message.view(G, N, n_m)
+        if record_messages:
+            sent.append(out.message.detach().view(B, R, N, n_m))
+        if last:
+            break
+        a, logp = act(t, out.logits)
+        if logp is not None:
+            log_prob = log_prob + logp
+        taken.append(a)
+    return state, log_prob, taken, sent
+
+
+def _known_walk(net: AgentNet, percepts: torch.Tensor, actions: torch.Tensor, state: agent_step.AgentState, mix: torch.Tensor,
+                B: int, R: int, N: int, shared_first: bool, decide: bool, communicate: bool, record_messages: bool, trains: bool):
+    """_time_loop over percepts (T, rows, ·) and moves (T−1, rows) known in advance (random walks,
+    replay): no perception and no draw inside, so torch.compile can take the T steps as one graph."""
+
+    def act(t: int, logits: torch.Tensor | None):
+        if not decide:
+            return actions[t], None
+        return agent_step.choose(logits, "replay", recorded=actions[t])
+
+    steps = percepts.unbind(0)  # one backward stack, not T zero-filled selects
+    return _time_loop(net, lambda t: steps[t], act, state, mix, len(steps), B, R, N, shared_first, decide,
+                      communicate, record_messages, trains)
+
+
+_compiled_walk = None
+
+
+def compiled_walk():
+    """_known_walk through torch.compile (inductor; made at the first call, each new shape compiles once)."""
+    global _compiled_walk
+    if _compiled_walk is None:
+        _compiled_walk = torch.compile(_known_walk, fullgraph=True)
+    return _compiled_walk
+
+
 def rollout(
     net: AgentNet,
     images: torch.Tensor,
@@ -151,76 +208,57 @@ def rollout(
     communicate: bool = True,
     record_messages: bool = False,
     noise: torch.Tensor | None = None,
+    compile: bool = False,
 ) -> Rollout:
     """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N).
 
     `actions` are the recorded moves (replay) or, for "uniform", moves drawn beforehand (else drawn
-    here); `noise` (T−1, B, R, N) uniforms make "sample" invert π's CDF (agents/step.choose)."""
-    # long because: one time loop in the order agents/episode.py runs it in an agent process;
-    # split into pieces, the order the equivalence tests rely on would no longer be visible at once
+    here); `noise` (T−1, B, R, N) uniforms make "sample" invert π's CDF (agents/step.choose).
+    `compile` (--compile) runs the T steps of the known-pose policies (uniform, replay) through
+    torch.compile: the same operations, fused (tests/test_compile.py checks it against eager)."""
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose one of {POLICIES}")
     B, R, N, _ = poses0.shape
     T, f = cfg.horizon, cfg.window
     _, _, H, W = images.shape
     device = images.device
-    G = B * R
-    rows = G * N
+    rows = B * R * N
     image_index = torch.arange(B, device=device).repeat_interleave(R * N)
     pose = poses0.reshape(rows, 2)
-    hidden, n_m = net.cfg.hidden, net.cfg.message
 
     trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
+    # step 0 of rollouts that start alike is computed once per image
+    shared_first = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))
+    state = agent_step.initial_state(rows, net.cfg.hidden, device)
     if policy == "uniform" and actions is None:
         actions = uniform_actions(T, B, R, N, net.cfg.actions, generator, device)
     if known:
         if actions is None or actions.shape != (T - 1, B, R, N):
             raise ValueError(f"replay needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")
-        all_poses = trajectory_poses(pose, actions.reshape(T - 1, rows), cfg, H, W)  # (T, rows, 2)
+        moves = actions.reshape(T - 1, rows)
+        all_poses = trajectory_poses(pose, moves, cfg, H, W)  # (T, rows, 2)
         percepts = perceive_rows(net, images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f, decide, trains)
-        percepts = percepts.view(T, rows, -1).unbind(0)  # one backward stack, not T zero-filled selects
-
-    state = agent_step.initial_state(rows, hidden, device)
-    inbox = agent_step.zero_inbox(G, N, n_m, device)
-    log_prob = torch.zeros(rows, device=device)
-    taken, seen, sent = [], [pose], []
-    for t in range(T):
-        if known:
-            percept = percepts[t]
-        else:
-            percept = perceive_rows(net, images, image_index, pose, f, decide, trains)
-        last = t == T - 1
-        send = (communicate and not last) or record_messages
-        if t == 0 and R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0)):
-            out = _shared_first_step(net, state, percept, inbox, mix, B, R, N, decide and not last, send, trains)
-        else:
-            out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=send, trains=trains)
-        state = out.state
-        if communicate and not last:
-            inbox = out.message.view(G, N, n_m)
-        if record_messages:
-            sent.append(out.message.detach().view(B, R, N, n_m))
-        if last:
-            break
-        if decide:
-            a, logp = agent_step.choose(out.logits, policy, generator, actions[t].reshape(rows) if known else None,
-                                        noise[t].reshape(rows) if noise is not None else None)
-            log_prob = log_prob + logp
-        else:
-            a = actions[t].reshape(rows)
-        taken.append(a)
-        if known:
-            pose = all_poses[t + 1]
-        else:
-            pose = world.move(pose, a, cfg.move, H, W, f)
-            seen.append(pose)
-    q = agent_step.predict(net, state).view(B, R, N, -1)
-    if known:
+        walk = compiled_walk() if compile else _known_walk
+        state, log_prob, taken, sent = walk(net, percepts.view(T, rows, -1), moves, state, mix, B, R, N, shared_first,
+                                            decide, communicate, record_messages, trains)
         poses_out = all_poses.view(T, B, R, N, 2)
     else:
+        seen = [pose]
+
+        def percept_at(t: int) -> torch.Tensor:
+            return perceive_rows(net, images, image_index, seen[-1], f, decide, trains)
+
+        def act(t: int, logits: torch.Tensor):
+            a, logp = agent_step.choose(logits, policy, generator, None, noise[t].reshape(rows) if noise is not None else None)
+            seen.append(world.move(seen[-1], a, cfg.move, H, W, f))
+            return a, logp
+
+        state, log_prob, taken, sent = _time_loop(net, percept_at, act, state, mix, T, B, R, N, shared_first, decide,
+                                                  communicate, record_messages, trains)
         poses_out = torch.stack(seen).view(T, B, R, N, 2)
+    q = agent_step.predict(net, state).view(B, R, N, -1)
     acts = torch.stack(taken).view(T - 1, B, R, N) if taken else torch.zeros(0, B, R, N, dtype=torch.long, device=device)
     return Rollout(
         q=q,

@@ -123,7 +123,7 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
             # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
             out = rollout(net, imgs, batch.poses0[mine].to(cfg.device), run.mix_for(N),
                           wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), batch.policy,
-                          actions=acts, generator=gen, communicate=cfg.communicate, noise=noise)
+                          actions=acts, generator=gen, communicate=cfg.communicate, noise=noise, compile=cfg.compile)
             r = reward(out.q_bar, labs, cfg.reward)
             loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
             if group.size > 1:
@@ -174,7 +174,7 @@ def resumed(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
     saved = TrainConfig.from_dict(state["config"])
     saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
     saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
-    saved.tensorboard, saved.nproc, saved.gradient_sum = cfg.tensorboard, cfg.nproc, cfg.gradient_sum
+    saved.tensorboard, saved.nproc, saved.gradient_sum, saved.compile = cfg.tensorboard, cfg.nproc, cfg.gradient_sum, cfg.compile
     return saved
 
 

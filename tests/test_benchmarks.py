@@ -29,9 +29,13 @@ def test_paired_updates_times_maic_and_plain_alternately():
 
 
 def test_train_throughput_reports_the_run_it_measured():
-    row = _run("train_throughput.py", "--stage", "1", "--policy-trains", "all", "--batches", "2", "--repeats", "1", "--plain")
-    assert row["policy_trains"] == "all" and row["when"].endswith("UTC")
+    row = _run("train_throughput.py", "--stage", "1", "--policy-trains", "all", "--batches", "2", "--repeats", "2", "--plain",
+               "--nproc", "2")
+    assert row["policy_trains"] == "all" and row["when"].endswith("UTC") and row["nproc"] == 2
+    assert row["gradient_sum"] == "auto" and row["plain_threads"] == 2  # the plain update on both processes' cores
     assert row["images_per_s"] > 0 and row["plain_images_per_s"] > 0 and 0 < row["fraction_of_peak"] < 1
+    assert row["speedup_over_plain"] == pytest.approx(row["images_per_s"] / row["plain_images_per_s"], rel=0.01)
+    assert row["speedup_per_block_pair"] > 0 and row["peak_matmul_gflop_s"] > 0
 
 
 def test_train_throughput_on_mnist_images_says_so(mnist_dir):
