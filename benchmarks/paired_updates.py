@@ -49,7 +49,7 @@ def main() -> None:
     p20 = {name: quantile(v, 0.2) for name, v in ms.items()}
     print(json.dumps({
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "horizon": cfg.horizon, "rollouts": cfg.rollouts,
-        "batch_size": cfg.batch_size, "threads": torch.get_num_threads(), "policy_trains": cfg.policy_trains,
+        "batch_size": cfg.batch_size, "threads": torch.get_num_threads(), "policy_trains": cfg.policy_trains, "compile": cfg.compile,
         "images": args.images, "updates": args.updates, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "maic_ms_median": round(med["maic"], 2), "plain_ms_median": round(med["plain"], 2),
         "maic_ms_p20": round(p20["maic"], 2), "plain_ms_p20": round(p20["plain"], 2),
