@@ -216,6 +216,8 @@ def rollout(
     here); `noise` (T−1, B, R, N) uniforms make "sample" invert π's CDF (agents/step.choose).
     `compile` (--compile) runs the T steps of the known-pose policies (uniform, replay) through
     torch.compile: the same operations, fused (tests/test_compile.py checks it against eager)."""
+    # long because: the checks, the known poses' perception and both ways into _time_loop (known moves, or
+    # moves drawn step by step) read best side by side: they must give the same episodes (tests/test_step.py)
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose one of {POLICIES}")
     B, R, N, _ = poses0.shape
