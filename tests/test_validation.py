@@ -90,6 +90,8 @@ SWARM_CASES = [
     (["--run", "a/b"], "--run 'a/b': a name of letters"),
     (["--zenoh-config", "/nonexistent.json5"], "--zenoh-config /nonexistent.json5: no such file"),
     (["--horizon", "0"], "--horizon 0: must be at least 1"),
+    (["--nproc", "2", "--compile"], "--nproc/--compile: options of `maic train`'s vectorized trainer"),
+    (["--gradient-sum", "all-reduce"], "--gradient-sum: options of `maic train`'s vectorized trainer"),
 ]
 
 
