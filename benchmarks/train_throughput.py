@@ -74,13 +74,6 @@ def block(update, batches: int, sync=lambda: None) -> float:
     return (time.perf_counter() - t) / batches
 
 
-def timed(update, batches: int, repeats: int, sync=lambda: None) -> float:
-    """Seconds per update: the best of `repeats` blocks of `batches` updates (after a warm-up)."""
-    for _ in range(5):
-        update()
-    return min(block(update, batches, sync) for _ in range(repeats))
-
-
 IMAGES = ("random", "mnist")
 
 

@@ -65,7 +65,7 @@ class TrainConfig(DictConfig):
     device: str = field(default="cpu", metadata={"help": "torch device: cpu or cuda", "group": "training"})
     nproc: int = field(default=1, metadata={"help": "data-parallel processes sharing each batch (torch.distributed: gloo on cpu, nccl on cuda; torchrun sets its own)", "group": "training", "min": 1})
     gradient_sum: str = field(default="auto", metadata={"help": "how the --nproc processes sum gradients: shared-memory (one host: each writes its row, one barrier, each adds the rows), all-reduce (gloo/nccl), or auto (shared memory for CPU processes that all see /dev/shm, else all-reduce)", "group": "training", "choices": GRADIENT_SUMS})
-    compile: bool = field(default=False, metadata={"help": "run the random walk's T steps through torch.compile (stage 1; inductor compiles once per batch shape at the start, ~25 s on 2 cores)", "group": "training"})
+    compile: bool = field(default=False, metadata={"help": "run the random walk's T steps through torch.compile (stage 1; inductor compiles once per batch shape at the start, ~40 s on 2 cores)", "group": "training"})
     out: str = field(default="runs/latest", metadata={"help": "run folder: checkpoints, metrics, figures", "group": "training"})
     progress: bool = field(default=True, metadata={"help": "show progress bars", "group": "training"})
     tensorboard: bool = field(default=False, metadata={"help": "also write TensorBoard scalars into OUT/tensorboard/ (the tensorboard extra)", "group": "training"})
