@@ -126,8 +126,40 @@ class WindowConv2d(nn.Conv2d):
         return out.view(rows, self.out_channels, out_h, out_w)
 
 
+class _ReLUFromOutput(torch.autograd.Function):
+    """ReLU whose backward reads its output's sign: grad·sign(relu(x)) is threshold_backward's value, but
+    there is no bool mask in the graph for inductor to store."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        out = x.clamp_min(0)
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (out,) = ctx.saved_tensors
+        return grad * torch.sign(out)
+
+
+class ReLU(nn.ReLU):
+    """nn.ReLU (same module, same state dict); under torch.compile, _ReLUFromOutput.
+
+    Inductor's CPU code keeps the mask `relu(x) <= 0` for the backward as a bool tensor where the
+    output itself is not needed (the decoder's, whose consumer is the constant mixing matrix), and
+    stores it through at::vec's generic VecMask→bool path: 668 µs per 16,384 values on these AVX-512
+    machines, against 83 µs for a float result. Without the bool, --compile's stage-1 update is 1.07×
+    faster (benchmarks/compile_kernels.py); eager keeps PyTorch's own ReLU (no autograd.Function cost).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.compiler.is_compiling():
+            return _ReLUFromOutput.apply(x)
+        return super().forward(x)
+
+
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, out))
+    return nn.Sequential(nn.Linear(inp, hidden), ReLU(), nn.Linear(hidden, out))
 
 
 class AgentNet(nn.Module):
@@ -137,15 +169,15 @@ class AgentNet(nn.Module):
         n, f = cfg.hidden, cfg.window
         self.features = nn.Sequential(
             WindowConv2d(cfg.channels, cfg.conv1, 3, padding=1),
-            nn.ReLU(),
+            ReLU(),
             WindowConv2d(cfg.conv1, cfg.conv2, 3, padding=1),
-            nn.ReLU(),
+            ReLU(),
             nn.Flatten(),
             nn.Linear(cfg.conv2 * f * f, n),
-            nn.ReLU(),
+            ReLU(),
         )
-        self.pose = nn.Sequential(nn.Linear(2, n), nn.ReLU())
-        self.decoder = nn.Sequential(nn.Linear(cfg.message, n), nn.ReLU())
+        self.pose = nn.Sequential(nn.Linear(2, n), ReLU())
+        self.decoder = nn.Sequential(nn.Linear(cfg.message, n), ReLU())
         self.belief = GatedCell(n)
         self.decision = GatedCell(n)
         self.message = _mlp(n, n, cfg.message)
