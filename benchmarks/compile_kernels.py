@@ -2,7 +2,7 @@
 
 1. Kernels (public torch.compile only): a bool mask `x <= 0` of 16,384 floats (what inductor keeps
    for a ReLU's backward; agents/net.ReLU avoids it) and tanh of 65,536 floats, Sleef's against the
-   exp form (learner/rollout.COMPILE_OPTIONS), each beside eager. Microseconds per call, the
+   exp form (learner/rollout.compile_options), each beside eager. Microseconds per call, the
    compiled call's overhead (~30 µs) included.
 2. Updates (--updates N): the stage-1 update of train_throughput.py compiled four ways — neither
    work-around, each alone, both (what --compile does) — alternated in blocks of 5 updates, so the
@@ -43,7 +43,7 @@ def per_call_us(fn, x: torch.Tensor, calls: int = 2000) -> float:
 def kernels() -> dict[str, float]:
     x, y = torch.randn(16384), torch.randn(65536)
     tanh_sleef = torch.compile(lambda v: torch.tanh(v))
-    tanh_exp = torch.compile(lambda v: torch.tanh(v), options=rollout_module.COMPILE_OPTIONS)
+    tanh_exp = torch.compile(lambda v: torch.tanh(v), options=rollout_module.compile_options())
     return {
         "bool_mask_compiled_us": per_call_us(torch.compile(lambda v: v <= 0), x),
         "float_mask_compiled_us": per_call_us(torch.compile(lambda v: (v <= 0).float()), x),
@@ -67,7 +67,7 @@ def compiled_walk_for(way: str):
     """_known_walk compiled for one way, under its own code object (dynamo caches per code object)."""
     namespace = {"rollout_module": rollout_module}
     exec(f"def walk_{way}(*a):\n    return rollout_module._known_walk(*a)\n", namespace)
-    options = rollout_module.COMPILE_OPTIONS if way in ("tanh", "both") else {}
+    options = rollout_module.compile_options() if way in ("tanh", "both") else {}
     return torch.compile(namespace[f"walk_{way}"], fullgraph=True, options=options)
 
 

@@ -185,10 +185,16 @@ def _known_walk(net: AgentNet, percepts: torch.Tensor, actions: torch.Tensor, st
                       communicate, record_messages, trains)
 
 
-# Inductor's CPU tanh (Sleef) costs 3-6x eager's here; its exp form 2/(1+e^-2x) - 1 about half of it, within
-# 2e-7 of eager's. The LSTM cells' tanh then costs less in the forward and in the backward's recomputation:
-# 1.02x alone, 1.09x with agents/net.ReLU's (benchmarks/compile_kernels.py). Ignored by the GPU backend.
-COMPILE_OPTIONS = {"cpp.use_decompose_tanh": True}
+def compile_options() -> dict[str, bool]:
+    """Inductor options of compiled_walk. Inductor's CPU tanh (Sleef) costs 3-6x eager's here; its exp form
+    2/(1+e^-2x) - 1 about half of it, within 2e-7 of eager's, so the LSTM cells' tanh costs less in the forward
+    and in the backward's recomputation: 1.02x alone, 1.09x with agents/net.ReLU's (benchmarks/compile_kernels.py).
+    The option came with torch 2.8 (left out before); the GPU backend ignores it."""
+    from torch._inductor import config
+
+    return {"cpp.use_decompose_tanh": True} if hasattr(config.cpp, "use_decompose_tanh") else {}
+
+
 _compiled_walk = None
 
 
@@ -196,7 +202,7 @@ def compiled_walk():
     """_known_walk through torch.compile (inductor; made at the first call, each new shape compiles once)."""
     global _compiled_walk
     if _compiled_walk is None:
-        _compiled_walk = torch.compile(_known_walk, fullgraph=True, options=COMPILE_OPTIONS)
+        _compiled_walk = torch.compile(_known_walk, fullgraph=True, options=compile_options())
     return _compiled_walk
 
 
