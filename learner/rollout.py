@@ -189,7 +189,7 @@ def compile_options() -> dict[str, bool]:
     """Inductor options of compiled_walk. Inductor's CPU tanh (Sleef) costs 3-6x eager's here; its exp form
     2/(1+e^-2x) - 1 about half of it, within 2e-7 of eager's, so the LSTM cells' tanh costs less in the forward
     and in the backward's recomputation: 1.02x alone, 1.09x with agents/net.ReLU's (benchmarks/compile_kernels.py).
-    The option came with torch 2.8 (left out before); the GPU backend ignores it."""
+    Left out where this torch lacks the option (added to inductor in 2025); the GPU backend ignores it."""
     from torch._inductor import config
 
     return {"cpp.use_decompose_tanh": True} if hasattr(config.cpp, "use_decompose_tanh") else {}
