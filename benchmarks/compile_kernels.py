@@ -28,7 +28,8 @@ import learner.rollout as rollout_module
 from deploy.cli import add_config_flags, config_from_args
 from train_throughput import OPTIONS, maic_update
 
-WAYS = ("neither", "relu", "tanh", "both")
+# each way: (agents/net.ReLU under compile, the exp-form tanh)
+WAYS = {"neither": (False, False), "relu": (True, False), "tanh": (False, True), "both": (True, True)}
 
 
 def per_call_us(fn, x: torch.Tensor, calls: int = 2000) -> float:
@@ -67,7 +68,7 @@ def compiled_walk_for(way: str):
     """_known_walk compiled for one way, under its own code object (dynamo caches per code object)."""
     namespace = {"rollout_module": rollout_module}
     exec(f"def walk_{way}(*a):\n    return rollout_module._known_walk(*a)\n", namespace)
-    options = rollout_module.compile_options() if way in ("tanh", "both") else {}
+    options = rollout_module.compile_options() if WAYS[way][1] else {}
     return torch.compile(namespace[f"walk_{way}"], fullgraph=True, options=options)
 
 
@@ -78,7 +79,7 @@ def updates(cfg, rounds: int) -> dict:
 
     def block(way: str, n: int) -> float:
         rollout_module.compiled_walk = lambda: walks[way]
-        PLAIN_RELU["on"] = way in ("neither", "tanh")
+        PLAIN_RELU["on"] = not WAYS[way][0]
         times = []
         for _ in range(n):
             start = time.perf_counter()
@@ -90,7 +91,7 @@ def updates(cfg, rounds: int) -> dict:
         block(way, 4)
     ms: dict[str, list[float]] = {way: [] for way in WAYS}
     for r in range(rounds):
-        for way in WAYS if r % 2 == 0 else WAYS[::-1]:
+        for way in list(WAYS) if r % 2 == 0 else list(WAYS)[::-1]:
             ms[way].append(block(way, 5) * 1e3)
     return {
         "ms_median": {way: round(statistics.median(v), 2) for way, v in ms.items()},
@@ -103,9 +104,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_flags(parser, only=OPTIONS)
     parser.add_argument("--updates", type=int, default=16, help="rounds of blocks (5 updates each way); 0: kernels only")
-    parser.set_defaults(batch_size=32, rollouts=4, threads=1, compile=True)
+    parser.set_defaults(batch_size=32, rollouts=4, threads=1)
     args = parser.parse_args()
     cfg = config_from_args(args)
+    cfg.compile = True  # every way is a compiled walk; --compile is implied
     torch.set_num_threads(max(1, cfg.threads or 1))
     out = {"when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "threads": torch.get_num_threads(), **kernels()}
     if args.updates:
