@@ -273,14 +273,16 @@ def _per_agent(net, images, p0, mix, wcfg, actions):
 
 
 def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_set):
+    """Two short stages at f=8: the vectorized trainer's final test accuracy at this budget is 34-43% over seeds
+    0-7 from about 10% (at f=4 it was 14-23%, and one CI machine's floats gave 11.6%: too close to chance)."""
     out = tmp_path / "run"
-    s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "4096", "--test-subset", "500",
+    s = swarm("--train", "--agents", "2", "--graph", "complete", "--window", "8", "--train-subset", "4096", "--test-subset", "500",
               "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.003", "--lr-policy", "0.003",
               "--reward", "ce", "--out", str(out))
     assert s.finish(timeout=150) == 0, s.text()
     rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
     before, after = rows[0]["test_greedy"], rows[-1]["test_greedy"]
-    assert after > before + 0.05, (before, after)
+    assert after > before + 0.1, (before, after)
     # the learner replayed exactly what the agents did (on-policy: the same weights version), both stages
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
                     r"over (\d+) on-policy updates")[1]
