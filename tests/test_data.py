@@ -1,6 +1,9 @@
 """agents/data.py: your own images (imagefolder:PATH, npz:PATH), resize, grayscale, the seeded split."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -211,6 +214,66 @@ def test_torchvision_positional_call_and_transforms(mnist_dir):
     assert small.images.shape == (10000, 1, 14, 14)
     torch.testing.assert_close(small.images[:8].mean((1, 2, 3)), plain.images[:8].mean((1, 2, 3)), atol=0.01, rtol=0)
     assert torch.equal(load_dataset("mnist", False, mnist_dir, False, grayscale=True).images[:4], plain.images[:4])
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_mnist_is_read_as_torchvision_reads_it(mnist_dir, train):
+    """The idx files are read without torchvision: the same images, labels and class names as its MNIST."""
+    import torchvision.datasets as tvd
+
+    ours, theirs = load_dataset("mnist", train, mnist_dir, False), tvd.MNIST(str(mnist_dir), train=train, download=False)
+    assert torch.equal(ours.images, theirs.data[:, None].float().div(255.0))
+    assert torch.equal(ours.labels, theirs.targets) and ours.labels.dtype == torch.long
+    assert ours.class_names == tuple(theirs.classes) and ours.classes == 10 and ours.name == "mnist"
+
+
+def test_the_mnist_familys_class_names_are_torchvisions():
+    import torchvision.datasets as tvd
+
+    from agents.data import _IDX_CLASSES
+
+    assert _IDX_CLASSES == {"mnist": tuple(tvd.MNIST.classes), "fashion-mnist": tuple(tvd.FashionMNIST.classes),
+                            "kmnist": tuple(tvd.KMNIST.classes)}
+
+
+def test_loading_mnist_imports_no_torchvision(mnist_dir):
+    """A world, learner or `maic train` process saves torchvision's ~3 s import (its models import torch._dynamo)."""
+    code = ("import sys; from agents.data import load_dataset; s = load_dataset('mnist', False, sys.argv[1], False); "
+            "print(len(s), 'torchvision' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code, str(mnist_dir)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["10000", "False"]
+
+
+def _idx_copy(mnist_dir, root, images: bytes | None = None):
+    raw = root / "MNIST" / "raw"
+    raw.mkdir(parents=True)
+    for name in ("t10k-images-idx3-ubyte", "t10k-labels-idx1-ubyte"):
+        (raw / name).write_bytes((mnist_dir / "MNIST" / "raw" / name).read_bytes())
+    if images is not None:
+        (raw / "t10k-images-idx3-ubyte").write_bytes(images)
+    return raw
+
+
+def test_a_broken_idx_file_is_one_line_naming_it(mnist_dir, tmp_path):
+    good = (mnist_dir / "MNIST" / "raw" / "t10k-images-idx3-ubyte").read_bytes()
+    raw = _idx_copy(mnist_dir, tmp_path / "cut", good[:-5])
+    with pytest.raises(DataError) as exc:
+        load_dataset("mnist", False, tmp_path / "cut", False)
+    assert "truncated" in _one_line(exc) and str(raw / "t10k-images-idx3-ubyte") in _one_line(exc)
+    _idx_copy(mnist_dir, tmp_path / "magic", b"\x00\x00\x0d\x03" + good[4:])  # floats, not bytes
+    with pytest.raises(DataError) as exc:
+        load_dataset("mnist", False, tmp_path / "magic", False)
+    assert "not an idx file" in _one_line(exc)
+    (tmp_path / "short" / "MNIST" / "raw").mkdir(parents=True)
+    labels = (mnist_dir / "MNIST" / "raw" / "t10k-labels-idx1-ubyte").read_bytes()
+    (tmp_path / "short" / "MNIST" / "raw" / "t10k-labels-idx1-ubyte").write_bytes(labels[:8] + labels[8:])
+    n = 9999  # one image fewer than labels
+    head = b"\x00\x00\x08\x03" + n.to_bytes(4, "big") + good[8:16]
+    (tmp_path / "short" / "MNIST" / "raw" / "t10k-images-idx3-ubyte").write_bytes(head + good[16:16 + n * 784])
+    with pytest.raises(DataError) as exc:
+        load_dataset("mnist", False, tmp_path / "short", False)
+    assert "9999 images, 10000 labels" in _one_line(exc)
 
 
 def test_train_config_resize_and_grayscale_reach_the_loader(tmp_path):
