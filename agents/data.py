@@ -4,7 +4,8 @@ Three kinds of source, named by ``--dataset``:
 
 * a torchvision set: ``mnist``, ``fashion-mnist``, ``kmnist``, ``cifar10``. The directory comes from
   --data-dir, else $MAIC_DATA_DIR, else ~/.cache/maic/data; a missing set is downloaded only when
-  `download` is true (the CLI's default).
+  `download` is true (the CLI's default). The MNIST family's idx files, once there, are read without
+  torchvision (agents/idx.py).
 * ``imagefolder:PATH``, your own images in torchvision's ImageFolder layout: one sub-folder per class
   (``PATH/cat/1.png``, ``PATH/dog/7.jpg``; classes are the sorted folder names). If PATH holds
   ``train/`` and ``test/`` sub-folders (each laid out that way, with the same classes) they are the
@@ -39,6 +40,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from agents.idx import IDX_CLASSES, idx_files, read_idx
+
 DATASETS = ("mnist", "fashion-mnist", "kmnist", "cifar10")
 FILE_SOURCES = ("imagefolder", "npz")
 DEFAULT_DATA_DIR = "~/.cache/maic/data"
@@ -68,43 +71,6 @@ class ImageSet:
 
 def data_dir(explicit: str | os.PathLike | None = None) -> Path:
     return Path(explicit or os.environ.get("MAIC_DATA_DIR") or DEFAULT_DATA_DIR).expanduser()
-
-
-# The MNIST family as torchvision lays it out (ROOT/<class name>/raw/, the uncompressed idx files a
-# download leaves) is read here directly: importing torchvision costs ~3 s of CPU per process (its
-# models import torch._dynamo), paid by every world, learner and `maic train` rank. The arrays are
-# the same bytes torchvision reads (tests/test_data.py compares); a download, or any other set, goes
-# through torchvision.
-_IDX_FOLDERS = {"mnist": "MNIST", "fashion-mnist": "FashionMNIST", "kmnist": "KMNIST"}
-_IDX_CLASSES = {  # torchvision's `classes` of each (tests/test_data.py checks them against torchvision)
-    "mnist": ("0 - zero", "1 - one", "2 - two", "3 - three", "4 - four", "5 - five", "6 - six", "7 - seven",
-              "8 - eight", "9 - nine"),
-    "fashion-mnist": ("T-shirt/top", "Trouser", "Pullover", "Dress", "Coat", "Sandal", "Shirt", "Sneaker", "Bag",
-                      "Ankle boot"),
-    "kmnist": ("o", "ki", "su", "tsu", "na", "ha", "ma", "ya", "re", "wo"),
-}
-
-
-def _idx_files(name: str, train: bool, root) -> tuple[Path, Path] | None:
-    """The split's (images, labels) idx files under torchvision's layout, or None when either is missing."""
-    if name not in _IDX_FOLDERS:
-        return None
-    raw = data_dir(root) / _IDX_FOLDERS[name] / "raw"
-    prefix = "train" if train else "t10k"
-    files = (raw / f"{prefix}-images-idx3-ubyte", raw / f"{prefix}-labels-idx1-ubyte")
-    return files if all(f.is_file() for f in files) else None
-
-
-def read_idx(path: Path, dims: int) -> np.ndarray:
-    """An idx file of unsigned bytes (magic 0x0000 08 <dims>, big-endian int32 sizes, then the data)."""
-    data = path.read_bytes()
-    head = 4 * (dims + 1)
-    if len(data) < head or data[:4] != bytes((0, 0, 0x08, dims)):
-        raise DataError(f"{path} is not an idx file of {dims}-dimensional unsigned bytes (magic {data[:4].hex() or 'missing'})")
-    shape = tuple(int.from_bytes(data[4 * (i + 1):4 * (i + 2)], "big") for i in range(dims))
-    if len(data) - head != int(np.prod(shape)):
-        raise DataError(f"{path} is truncated or too long: {len(data) - head} bytes of data for the shape {shape}")
-    return np.frombuffer(data, np.uint8, offset=head).reshape(shape)
 
 
 def _torchvision_class(name: str):
@@ -168,41 +134,46 @@ def load_configured(cfg, train: bool, download: bool | None = None) -> ImageSet:
 # ---- torchvision ------------------------------------------------------------------------------
 
 def _load_torchvision(name: str, train: bool, root, download: bool) -> ImageSet:
-    files = _idx_files(name, train, root)
-    if files is not None:
-        images, labels = read_idx(files[0], 3), read_idx(files[1], 1)
-        if len(images) != len(labels) or len(images) == 0:
-            raise DataError(f"the {name} {'train' if train else 'test'} set under {files[0].parent} is corrupt: "
-                            f"{len(images)} images, {len(labels)} labels")
-        return ImageSet(torch.from_numpy(images[:, None].copy()).float().div_(255.0),
-                        torch.from_numpy(labels.astype(np.int64)), 10, name, _IDX_CLASSES[name])
-    where = data_dir(root)
-    cls = _torchvision_class(name)
     split = "train" if train else "test"
-    try:
+    files = idx_files(data_dir(root), name, train)
+    if files is not None:
+        where = files[0].parent
         try:
-            ds = cls(root=str(where), train=train, download=False)
-        except RuntimeError:
-            if not download:
-                raise
-            ds = cls(root=str(where), train=train, download=True)
-    except Exception as exc:  # torchvision raises RuntimeError, OSError, ValueError, EOFError... for bad files
-        raise DataError(
-            f"cannot read the {name} {split} set under {where} ({type(exc).__name__}: {exc}). "
-            f"Point --data-dir or MAIC_DATA_DIR at a folder holding {cls.__name__}/raw (torchvision's layout), "
-            f"or allow the download (it needs internet)."
-        ) from None
-    data = ds.data
-    array = data.numpy() if isinstance(data, torch.Tensor) else np.asarray(data)
+            array, targets, classes = read_idx(files[0], 3), read_idx(files[1], 1), IDX_CLASSES[name]
+        except ValueError as exc:
+            raise DataError(str(exc)) from None
+    else:
+        where = data_dir(root)
+        ds = _torchvision_set(name, train, where, download)
+        data, targets, classes = ds.data, ds.targets, ds.classes
+        array = data.numpy() if isinstance(data, torch.Tensor) else np.asarray(data)
     if array.ndim == 3:  # (B, H, W) grey
         array = array[:, None]
     else:  # (B, H, W, C)
         array = array.transpose(0, 3, 1, 2)
     images = torch.from_numpy(np.ascontiguousarray(array)).float().div_(255.0)
-    labels = torch.as_tensor(np.asarray(ds.targets), dtype=torch.long)
+    labels = torch.as_tensor(np.asarray(targets), dtype=torch.long)
     if len(images) != len(labels) or len(images) == 0:
         raise DataError(f"the {name} {split} set under {where} is corrupt: {len(images)} images, {len(labels)} labels")
-    return ImageSet(images, labels, len(ds.classes), name, tuple(ds.classes))
+    return ImageSet(images, labels, len(classes), name, tuple(classes))
+
+
+def _torchvision_set(name: str, train: bool, where: Path, download: bool):
+    """torchvision's dataset object (downloaded when missing and `download`), or a one-line DataError."""
+    cls = _torchvision_class(name)
+    try:
+        try:
+            return cls(root=str(where), train=train, download=False)
+        except RuntimeError:
+            if not download:
+                raise
+            return cls(root=str(where), train=train, download=True)
+    except Exception as exc:  # torchvision raises RuntimeError, OSError, ValueError, EOFError... for bad files
+        raise DataError(
+            f"cannot read the {name} {'train' if train else 'test'} set under {where} ({type(exc).__name__}: {exc}). "
+            f"Point --data-dir or MAIC_DATA_DIR at a folder holding {cls.__name__}/raw (torchvision's layout), "
+            f"or allow the download (it needs internet)."
+        ) from None
 
 
 # ---- resize and grayscale -----------------------------------------------------------------------

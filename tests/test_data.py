@@ -230,9 +230,9 @@ def test_mnist_is_read_as_torchvision_reads_it(mnist_dir, train):
 def test_the_mnist_familys_class_names_are_torchvisions():
     import torchvision.datasets as tvd
 
-    from agents.data import _IDX_CLASSES
+    from agents.idx import IDX_CLASSES
 
-    assert _IDX_CLASSES == {"mnist": tuple(tvd.MNIST.classes), "fashion-mnist": tuple(tvd.FashionMNIST.classes),
+    assert IDX_CLASSES == {"mnist": tuple(tvd.MNIST.classes), "fashion-mnist": tuple(tvd.FashionMNIST.classes),
                             "kmnist": tuple(tvd.KMNIST.classes)}
 
 
@@ -265,15 +265,24 @@ def test_a_broken_idx_file_is_one_line_naming_it(mnist_dir, tmp_path):
     with pytest.raises(DataError) as exc:
         load_dataset("mnist", False, tmp_path / "magic", False)
     assert "not an idx file" in _one_line(exc)
-    (tmp_path / "short" / "MNIST" / "raw").mkdir(parents=True)
-    labels = (mnist_dir / "MNIST" / "raw" / "t10k-labels-idx1-ubyte").read_bytes()
-    (tmp_path / "short" / "MNIST" / "raw" / "t10k-labels-idx1-ubyte").write_bytes(labels[:8] + labels[8:])
-    n = 9999  # one image fewer than labels
-    head = b"\x00\x00\x08\x03" + n.to_bytes(4, "big") + good[8:16]
-    (tmp_path / "short" / "MNIST" / "raw" / "t10k-images-idx3-ubyte").write_bytes(head + good[16:16 + n * 784])
+    n = 9999  # a well-formed file of one image fewer than the labels
+    _idx_copy(mnist_dir, tmp_path / "short", b"\x00\x00\x08\x03" + n.to_bytes(4, "big") + good[8:16 + n * 784])
     with pytest.raises(DataError) as exc:
         load_dataset("mnist", False, tmp_path / "short", False)
     assert "9999 images, 10000 labels" in _one_line(exc)
+
+
+def test_missing_idx_files_go_to_torchvision_which_says_where_it_looked(mnist_dir, tmp_path):
+    """Without the split's two files the loader asks torchvision (which would download): without download, one line."""
+    for root in (tmp_path / "empty", tmp_path / "test-only"):
+        root.mkdir()
+    _idx_copy(mnist_dir, tmp_path / "test-only")  # the test split is there: read; the training split is not
+    assert len(load_dataset("mnist", False, tmp_path / "test-only", False)) == 10000
+    for root, train in ((tmp_path / "empty", False), (tmp_path / "test-only", True)):
+        with pytest.raises(DataError) as exc:
+            load_dataset("mnist", train, root, False)
+        assert f"cannot read the mnist {'train' if train else 'test'} set under {root}" in _one_line(exc)
+        assert "MNIST/raw" in _one_line(exc)
 
 
 def test_train_config_resize_and_grayscale_reach_the_loader(tmp_path):
