@@ -134,8 +134,8 @@ def load_configured(cfg, train: bool, download: bool | None = None) -> ImageSet:
 # ---- torchvision ------------------------------------------------------------------------------
 
 def _load_torchvision(name: str, train: bool, root, download: bool) -> ImageSet:
-    split = "train" if train else "test"
-    files = idx_files(data_dir(root), name, train)
+    split, base = "train" if train else "test", data_dir(root)
+    files = idx_files(base, name, train)
     if files is not None:
         where = files[0].parent
         try:
@@ -143,7 +143,7 @@ def _load_torchvision(name: str, train: bool, root, download: bool) -> ImageSet:
         except ValueError as exc:
             raise DataError(str(exc)) from None
     else:
-        where = data_dir(root)
+        where = base
         ds = _torchvision_set(name, train, where, download)
         data, targets, classes = ds.data, ds.targets, ds.classes
         array = data.numpy() if isinstance(data, torch.Tensor) else np.asarray(data)

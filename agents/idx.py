@@ -2,7 +2,7 @@
 
 torchvision lays a downloaded MNIST, FashionMNIST or KMNIST out as ROOT/<class name>/raw/ with the
 uncompressed idx files; agents/data.py reads them here when they are there. Importing torchvision
-costs ~3 s of CPU per process (torchvision.models imports torch._dynamo), paid by every world,
+costs ~2.8 s of CPU per process (torchvision.models imports torch._dynamo), paid by every world,
 learner and `maic train` rank; these are the same bytes torchvision reads (tests/test_data.py
 compares images, labels and class names). A download, or any other set, still goes through it.
 """

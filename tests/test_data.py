@@ -246,12 +246,11 @@ def test_loading_mnist_imports_no_torchvision(mnist_dir):
 
 
 def _idx_copy(mnist_dir, root, images: bytes | None = None):
+    """root/MNIST/raw with MNIST's test split, its images file replaced by `images` when given."""
     raw = root / "MNIST" / "raw"
     raw.mkdir(parents=True)
-    for name in ("t10k-images-idx3-ubyte", "t10k-labels-idx1-ubyte"):
-        (raw / name).write_bytes((mnist_dir / "MNIST" / "raw" / name).read_bytes())
-    if images is not None:
-        (raw / "t10k-images-idx3-ubyte").write_bytes(images)
+    for name, content in (("t10k-images-idx3-ubyte", images), ("t10k-labels-idx1-ubyte", None)):
+        (raw / name).write_bytes(content if content is not None else (mnist_dir / "MNIST" / "raw" / name).read_bytes())
     return raw
 
 
