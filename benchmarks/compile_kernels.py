@@ -25,7 +25,7 @@ from torch import nn
 
 import agents.net
 import learner.rollout as rollout_module
-from deploy.cli import add_config_flags, config_from_args
+from deploy.flags import add_config_flags, config_from_args
 from train_throughput import OPTIONS, maic_update
 
 # each way: (agents/net.ReLU under compile, the exp-form tanh)

@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from deploy.cli import add_config_flags, config_from_args
+from deploy.flags import add_config_flags, config_from_args
 from train_throughput import IMAGES, OPTIONS, maic_update, plain_update
 
 

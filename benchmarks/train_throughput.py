@@ -31,7 +31,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from agents import world
-from deploy.cli import add_config_flags, config_from_args
+from deploy.flags import add_config_flags, config_from_args
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import rollout
 from learner.config import TrainConfig

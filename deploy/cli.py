@@ -1,4 +1,5 @@
-"""The `maic` command: train, eval and show (the swarm's commands come with deploy/swarm.py).
+"""The `maic` command: the dispatcher, and train, eval and show (the swarm's commands are deploy/swarm_cli.py's,
+the shared flag builders deploy/flags.py's).
 
 Every `maic train` flag is a TrainConfig field (learner/config.py), default included, listed
 under its field's `group` in --help. Errors a user can fix (an option out of range, a bad graph
@@ -9,19 +10,17 @@ SwarmConfig.validate) before any data is loaded.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
-import re
 import sys
-from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Sequence
 
-from agents.data import DataError, data_dir
+from agents.data import DataError
 from agents.graph import GraphError
-from agents.swarm_config import GROUPS, POLICIES, ConfigError
+from agents.swarm_config import POLICIES, ConfigError
 from bus.session import BusError
 from deploy import experiment_cli, keys, swarm_cli
+from deploy.flags import Parser, add_config_flags, check_eval_flags, config_from_args, eval_flags, write_predictions
 from deploy.watch import cli as watch_cli
 from learner.checkpoint import CheckpointError
 from learner.config import TrainConfig
@@ -43,53 +42,6 @@ def version() -> str:
         return installed("maic")
     except PackageNotFoundError:
         return __version__
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse whose errors are one line `maic: error: --flag VALUE: what is allowed`, exit 2."""
-
-    def error(self, message: str):
-        m = re.match(r"argument (\S+): invalid choice: '?(.*?)'? \(choose from (.*)\)$", message)
-        if m:
-            message = f"{m[1]} {m[2]}: choose one of {m[3].replace(chr(39), '')}"
-        elif m := re.match(r"argument (\S+): invalid (int|float) value: '?(.*?)'?$", message):
-            message = f"{m[1]} {m[3]}: must be {'an integer' if m[2] == 'int' else 'a number'}"
-        else:
-            message = re.sub(r"^argument (\S+): ", r"\1: ", message)
-        self.exit(2, f"maic: error: {message} (see {self.prog} --help)\n")
-
-
-def shown_default(name: str, default) -> str:
-    if name == "data_dir":
-        return f"$MAIC_DATA_DIR, else ~/.cache/maic/data; here: {data_dir()}"
-    return str(default)
-
-
-def add_config_flags(parser: argparse.ArgumentParser, cls=TrainConfig, only: Sequence[str] | None = None) -> None:
-    """One flag per dataclass field: --batch-size for batch_size, --no-X for booleans; each in the
-    argument group its field's metadata names (one group per title and parser)."""
-    groups = parser.__dict__.setdefault("_maic_groups", {})
-    for f in fields(cls):
-        if only is not None and f.name not in only:
-            continue
-        group = f.metadata.get("group", "")
-        if group and group not in groups:
-            groups[group] = parser.add_argument_group(GROUPS.get(group, group))
-        target = groups.get(group, parser)
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not MISSING else None
-        help_ = f"{f.metadata.get('help', '')} (default: {shown_default(f.name, default)})"
-        if default == "" and "default" in f.metadata.get("help", ""):
-            help_ = f.metadata["help"]
-        if f.type in (bool, "bool"):
-            target.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
-        else:
-            kind = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__, str)
-            target.add_argument(flag, dest=f.name, type=kind, default=default, help=help_, choices=f.metadata.get("choices"))
-
-
-def config_from_args(args: argparse.Namespace, cls=TrainConfig):
-    return cls.from_dict(vars(args))
 
 
 def report_epoch(row: dict) -> None:
@@ -136,17 +88,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def check_eval_flags(args: argparse.Namespace) -> None:
-    """The flags of eval_flags (and show's, eval's own), before anything is loaded."""
-    for name, low in (("test_subset", 0), ("agents", 0), ("horizon", 0), ("seed", 0), ("count", 1), ("first", 0)):
-        value = getattr(args, name, None)
-        if value is not None and value < low:
-            raise ConfigError(f"--{name.replace('_', '-')} {value}: must be at least {low}")
-    for policy in getattr(args, "policies", "greedy").split(","):
-        if policy not in POLICIES:
-            raise ConfigError(f"--policies {args.policies}: a comma-separated list of {', '.join(POLICIES)}")
-
-
 def _load_for_eval(args):
     from agents.data import load_configured
     from agents.graph import load_graph
@@ -182,15 +123,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
         write_predictions(args.predictions, test.labels.tolist(), ev.predicted.tolist())
         print(f"predictions: {args.predictions}", file=sys.stderr)
     return 0
-
-
-def write_predictions(path: str | Path, labels: Sequence[int], predicted: Sequence[int]) -> None:
-    """The CSV `index,label,predicted`, one row per test image (shared with `maic swarm --eval`)."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as fh:
-        out = csv.writer(fh)
-        out.writerow(["index", "label", "predicted"])
-        out.writerows((i, int(l), int(p)) for i, (l, p) in enumerate(zip(labels, predicted)))
 
 
 def cmd_show(args: argparse.Namespace) -> int:
@@ -249,18 +181,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.set_defaults(func=cmd_train)
 
-    def eval_flags(q):
-        q.add_argument("checkpoint", help="a checkpoint written by maic train, or a shipped model's name (models/)")
-        q.add_argument("--data-dir", default="", help=f"dataset folder (default: the checkpoint's, else $MAIC_DATA_DIR, else "
-                                                      f"~/.cache/maic/data; here: {data_dir()})")
-        q.add_argument("--test-subset", type=int, default=0, help="first K test images only (0 = all)")
-        q.add_argument("--download", action=argparse.BooleanOptionalAction, default=True,
-                       help="download the dataset when it is missing (default: true)")
-        q.add_argument("--graph", default="", help="override the checkpoint's communication graph")
-        q.add_argument("--agents", type=int, default=0, help="run with N agents (0 = the checkpoint's N)")
-        q.add_argument("--horizon", type=int, default=0, help="run with T observations (0 = the checkpoint's T)")
-        q.add_argument("--seed", type=int, default=0, help="seed of random initial poses and sampled actions")
-
     p = sub.add_parser("eval", help="test accuracy of a checkpoint")
     eval_flags(p)
     p.add_argument("--policies", default="greedy,sample", help="comma-separated: greedy, sample, uniform")
@@ -278,9 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=2.0, help="--gif/--mp4: steps per second (default: 2)")
     p.set_defaults(func=cmd_show)
 
-    swarm_cli.add_commands(sub, eval_flags)
+    swarm_cli.add_commands(sub)
     keys.add_command(sub)
-    experiment_cli.add_commands(sub, eval_flags)
+    experiment_cli.add_commands(sub)
     watch_cli.add_commands(sub)
     return parser
 

@@ -13,7 +13,7 @@ from deploy.experiments import EXPERIMENTS
 from deploy.experiments.common import BUDGET_NAMES
 
 
-def add_commands(sub, eval_flags=None) -> None:
+def add_commands(sub) -> None:
     p = sub.add_parser("experiment", help="run one of the paper's experiments: figures and a results table (resumable)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("name", choices=EXPERIMENTS + ("all",), help="the experiment (all: every one, each in OUT/NAME)")

@@ -34,7 +34,7 @@ def open_secure_hub(swarm: SwarmConfig, graph: Graph):
 
 def serve(swarm: SwarmConfig, graph: Graph) -> int:
     """`maic hub`: host the secure hub until SIGTERM or Ctrl-C (then exit 0: stopping a hub is its normal end)."""
-    from agents.lifecycle import Shutdown
+    from deploy.lifecycle import Shutdown
 
     session = open_secure_hub(swarm, graph)
     try:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.graph import Graph
-from agents.lifecycle import Shutdown, install
+from deploy.lifecycle import Shutdown, install
 from agents.swarm_config import SwarmConfig
 from bus import keys
 from bus.session import close_session, free_port, open_session

@@ -9,20 +9,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 
 from agents.swarm_config import ConfigError, SwarmConfig
+from deploy.lifecycle import exit_now
 from learner.config import TrainConfig
 
 log = logging.getLogger("maic")
 
 
 def _common(p: argparse.ArgumentParser, train_flags: bool = True) -> None:
-    from deploy.cli import add_config_flags
+    from deploy.flags import add_config_flags
 
     if train_flags:
         add_config_flags(p, TrainConfig)
@@ -43,7 +43,7 @@ def _mode(p: argparse.ArgumentParser, required: bool = False) -> None:
     g.add_argument("--eval", metavar="CHECKPOINT", default="", help="evaluate a checkpoint through the swarm")
 
 
-def add_commands(sub, eval_flags=None) -> None:
+def add_commands(sub) -> None:
     p = sub.add_parser("swarm", help="world, N agents and the learner as processes over Zenoh, supervised")
     _mode(p, required=True)
     _common(p)
@@ -90,7 +90,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     """--train: the flags; --eval: the checkpoint's config with --agents, --graph, --data-dir,
     --test-subset, --seed and --threads from the flags. Either is checked before anything loads;
     --eval takes a shipped model's name too (resolved here, so the plan holds the file)."""
-    from deploy.cli import check_eval_flags, config_from_args
+    from deploy.flags import check_eval_flags, config_from_args
     from learner import checkpoint
     from learner.models import resolve_model
 
@@ -122,7 +122,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def swarm_config(args: argparse.Namespace) -> SwarmConfig:
-    from deploy.cli import config_from_args
+    from deploy.flags import config_from_args
 
     return config_from_args(args, SwarmConfig).validate()
 
@@ -144,17 +144,8 @@ def plan_of(args: argparse.Namespace, needs_mode: bool = True):
     return plan
 
 
-def exit_now(rc: int) -> None:
-    """Leave without the interpreter's teardown: with torch loaded it takes seconds (3.7 s measured
-    here) after everything is already closed and written; sessions are closed, files flushed."""
-    logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(rc)
-
-
 def _process(role: str, args: argparse.Namespace):
-    from agents.lifecycle import install, setup_logging
+    from deploy.lifecycle import install, setup_logging
 
     setup_logging(role)
     install(args.parent_pid)
@@ -164,7 +155,7 @@ def _process(role: str, args: argparse.Namespace):
 
 
 def cmd_swarm(args: argparse.Namespace) -> int:
-    from agents.lifecycle import setup_logging
+    from deploy.lifecycle import setup_logging
     from deploy.swarm import launch
 
     setup_logging("swarm")
@@ -189,7 +180,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from agents.lifecycle import Shutdown
+    from deploy.lifecycle import Shutdown
     from agents.node import AgentNode
 
     _process(f"agent {args.id}", args)
@@ -216,7 +207,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
 
 
 def cmd_learner(args: argparse.Namespace) -> int:
-    from agents.lifecycle import Shutdown
+    from deploy.lifecycle import Shutdown
     from learner.server import LearnerNode
 
     _process("learner", args)
@@ -256,9 +247,9 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 def _world(args: argparse.Namespace) -> int:
     from agents.data import load_configured
-    from agents.lifecycle import Shutdown
+    from deploy.lifecycle import Shutdown
     from bus.node import Stop
-    from deploy.cli import write_predictions
+    from deploy.flags import write_predictions
     from deploy.hub import hosting
     from learner.evaluate import eval_poses
     from learner.world_node import WorldError, WorldNode

@@ -32,8 +32,7 @@ def check(args: argparse.Namespace) -> SwarmConfig:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from agents.lifecycle import install, setup_logging
-    from deploy.swarm_cli import exit_now
+    from deploy.lifecycle import exit_now, install, setup_logging
     from deploy.watch.observer import observer_bus
 
     cfg = check(args)

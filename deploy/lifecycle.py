@@ -1,4 +1,4 @@
-"""What every swarm process does the same way: logging, SIGTERM, and dying with its parent.
+"""What every swarm process does the same way: logging, SIGTERM, dying with its parent, and leaving fast.
 
 A swarm process must never outlive `maic swarm`: SIGTERM (the supervisor's shutdown) raises
 Shutdown in the main thread, so `finally` blocks close the Zenoh session and the process exits; a
@@ -53,3 +53,12 @@ def _watch_parent(parent_pid: int) -> None:
             os.kill(os.getpid(), signal.SIGTERM)
             return
         time.sleep(0.25)
+
+
+def exit_now(rc: int) -> None:
+    """Leave without the interpreter's teardown: with torch loaded it takes seconds (3.7 s measured
+    here) after everything is already closed and written; sessions are closed, files flushed."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
