@@ -16,12 +16,12 @@ the data set loaded as ``maic train`` loads it: ``parallel_env(**kwargs)`` (a Pa
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import numpy as np
 import torch
 
 from agents import world
-from agents.graph import Graph
 from agents.task import (
     MESSAGE_BOUND,
     REWARDS,
@@ -31,10 +31,11 @@ from agents.task import (
     task_spaces,
     team_reward,
 )
+from agents.task_spec import TaskSpec
 from agents.world_env import ImageClassificationEnv
 
 __all__ = [  # the names other libraries import from here; the classes live in world_env.py and task.py
-    "ImageClassificationEnv", "ImageClassificationTask", "VectorImageClassificationTask", "TaskCore",
+    "ImageClassificationEnv", "ImageClassificationTask", "VectorImageClassificationTask", "TaskCore", "TaskSpec",
     "team_reward", "task_spaces", "REWARDS", "VOTES", "MESSAGE_BOUND", "parallel_env", "env", "vector_env",
 ]
 
@@ -53,29 +54,16 @@ class VectorImageClassificationTask:
     ``single_action_space``).
     """
 
-    def __init__(
-        self,
-        images: torch.Tensor | np.ndarray,
-        labels: torch.Tensor | np.ndarray,
-        num_envs: int = 256,
-        n_agents: int = 2,
-        window: int = 4,
-        stride: int = 0,
-        horizon: int = 7,
-        graph: str | Graph = "complete",
-        message_size: int = 12,
-        layout: str = "inner",
-        reward: str = "correct",
-        vote: str | None = None,
-        classes: int | None = None,
-    ):
+    def __init__(self, images: torch.Tensor | np.ndarray, labels: torch.Tensor | np.ndarray, num_envs: int = 256,
+                 spec: TaskSpec | None = None, **options: Any):
+        """`spec` (agents/task_spec.py), or its fields as keywords, as the PettingZoo env takes them."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         # Validation, layouts and spaces exactly as the PettingZoo env's.
-        probe = ImageClassificationTask(images, labels, n_agents, window, stride, horizon, graph, message_size,
-                                        layout, reward, vote, classes)
+        probe = ImageClassificationTask(images, labels, TaskSpec.of(spec, **options))
         self.images, self.labels, self.classes = probe.images, probe.labels, probe.classes
-        self.num_envs, self.n_agents, self.horizon, self.layout = num_envs, n_agents, horizon, layout
+        self.spec = probe.spec
+        self.num_envs, self.n_agents, self.horizon, self.layout = num_envs, probe.n_agents, probe.horizon, probe.layout
         self.core = probe.core
         self.possible_agents = probe.possible_agents
         self.single_observation_space, self.single_action_space = task_spaces(self.core)
@@ -124,31 +112,18 @@ def _task_args(dataset, split, data_dir, download, subset):
     return data.images, data.labels, data.classes
 
 
-def parallel_env(
-    dataset: str = "mnist",
-    split: str = "train",
-    agents: int = 2,
-    window: int = 4,
-    stride: int = 0,
-    horizon: int = 7,
-    graph: str = "complete",
-    message_size: int = 12,
-    layout: str = "inner",
-    reward: str = "correct",
-    vote: str | None = None,
-    render_mode: str | None = None,
-    data_dir: str | None = None,
-    download: bool = True,
-    subset: int = 0,
-) -> ImageClassificationTask:
+def parallel_env(dataset: str = "mnist", split: str = "train", render_mode: str | None = None, data_dir: str | None = None,
+                 download: bool = True, subset: int = 0, **task: Any) -> ImageClassificationTask:
     """The task as a PettingZoo ParallelEnv, on a data set loaded the way ``maic train`` loads it.
 
     ``dataset`` is any name agents/data.py's load_dataset takes; ``data_dir`` defaults to
-    $MAIC_DATA_DIR, then ~/.cache/maic/data; ``subset`` keeps the first K images (0 = all).
+    $MAIC_DATA_DIR, then ~/.cache/maic/data; ``subset`` keeps the first K images (0 = all); ``task``
+    are agents/task_spec.py's TaskSpec fields (agents=2, window=4, stride=0, horizon=7, layout="inner",
+    graph="complete", message_size=12, reward="correct", vote=None), the classes being the data set's.
     """
+    spec = TaskSpec.of(**task)
     images, labels, classes = _task_args(dataset, split, data_dir, download, subset)
-    return ImageClassificationTask(images, labels, agents, window, stride, horizon, graph, message_size, layout,
-                                   reward, vote, classes, render_mode)
+    return ImageClassificationTask(images, labels, TaskSpec.of(spec, classes=classes), render_mode)
 
 
 def env(**kwargs):
@@ -158,11 +133,9 @@ def env(**kwargs):
     return parallel_to_aec(parallel_env(**kwargs))
 
 
-def vector_env(num_envs: int = 256, dataset: str = "mnist", split: str = "train", agents: int = 2, window: int = 4,
-               stride: int = 0, horizon: int = 7, graph: str = "complete", message_size: int = 12,
-               layout: str = "inner", reward: str = "correct", vote: str | None = None, data_dir: str | None = None,
-               download: bool = True, subset: int = 0) -> VectorImageClassificationTask:
-    """The task as a VectorImageClassificationTask of num_envs episodes per call."""
+def vector_env(num_envs: int = 256, dataset: str = "mnist", split: str = "train", data_dir: str | None = None,
+               download: bool = True, subset: int = 0, **task: Any) -> VectorImageClassificationTask:
+    """The task as a VectorImageClassificationTask of num_envs episodes per call; `task` as in parallel_env."""
+    spec = TaskSpec.of(**task)
     images, labels, classes = _task_args(dataset, split, data_dir, download, subset)
-    return VectorImageClassificationTask(images, labels, num_envs, agents, window, stride, horizon, graph,
-                                         message_size, layout, reward, vote, classes)
+    return VectorImageClassificationTask(images, labels, num_envs, TaskSpec.of(spec, classes=classes))

@@ -17,6 +17,7 @@ import torch
 from agents import step as agent_step
 from agents import world
 from agents.net import AgentNet
+from agents.seeds import agent_seed
 
 
 class Trajectory(NamedTuple):
@@ -25,11 +26,6 @@ class Trajectory(NamedTuple):
     actions: torch.Tensor  # (T−1, G) long
     log_prob: torch.Tensor  # (G,) Σ_t log π(a_t); zeros unless recorded
     exchange_seconds: float  # time spent waiting for in-neighbours' messages
-
-
-def sample_seed(seed: int, batch: int, agent: int) -> int:
-    """Seed of agent `agent`'s action draws in batch `batch` of a run seeded `seed`."""
-    return (seed * 1_000_003 + batch * 7919 + agent) % (2**63)
 
 
 @torch.inference_mode()
@@ -62,7 +58,7 @@ def run_episodes(
     policy = ep["policy"]
     decide = policy != "uniform"
     communicate = ep["communicate"] and K > 0
-    gen = torch.Generator().manual_seed(sample_seed(ep["seed"], ep["batch"], agent))
+    gen = torch.Generator().manual_seed(agent_seed(ep["seed"], ep["batch"], agent))
     image_index = torch.arange(B).repeat_interleave(R)
     pose = poses0[:, :, agent].reshape(G, 2)
     uniform = torch.randint(0, net.cfg.actions, (max(T - 1, 0), G), generator=gen) if not decide else None

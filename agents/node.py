@@ -7,8 +7,8 @@ Per episode batch (docs/WIRE.md has the protocol and every payload):
      step-t message and collecting the in-neighbours' (timeout: an error naming the missing agent);
   3. ratio consensus on q_i over the directed graph (agents/consensus.py's RatioConsensusNode),
      with the tolerance and round cap the batch names: one payload per round carries the whole
-     batch; every round waits for every in-neighbour (over lossy links, at most --msg-wait:
-     agents/agreement.py); the class of each episode is argmax of (max + min)/2 of the max/min
+     batch; every round waits for every in-neighbour (over lossy links, at most --msg-wait): the
+     consensus driver of agents/agreement.py, which this node owns and serves as its port; the class of each episode is argmax of (max + min)/2 of the max/min
      consensus, which every agent holds bit for bit when the stopping rule fires;
   4. publish the classes to the world and, when training, the trajectory to the learner.
 Weights change only between batches: the batch names the version, the agent switches before it.
@@ -26,23 +26,19 @@ from typing import Any
 
 import torch
 
-from agents import agreement
-from agents.agreement import BatchError, Consensus, lossy
+from agents.agreement import Agreement, BatchError, Consensus
 from agents.config import ModelConfig
 from agents.consensus import smallest_window
 from agents.episode import run_episodes
 from agents.graph import Graph
 from agents.net import AgentNet
-from agents.payloads import WeightsCheck, check_episodes, fits_network
+from agents.payloads import MAX_HORIZON, WeightsCheck, check_episodes, fits_network
 from agents.swarm_config import SwarmConfig
 from agents.trace import traced_rows, tracer
 from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 
 log = logging.getLogger("maic.agent")
-
-MAX_STEPS = 10_000  # messages claiming a later step than this are dropped (they would only pile up)
-
 
 class Aborted(Exception):
     """The world aborted the batch (an agent died, another agent timed out, ...)."""
@@ -65,20 +61,20 @@ class AgentNode(BusNode):
         self.out_degree = graph.out_degree(index)
         self.mix = graph.local_mix(index)
         self.window = smallest_window(graph)
+        self.lossy = swarm.robust and swarm.msg_wait > 0
+        self.agreement = Agreement(self, self.ins, graph.out_neighbours(index), self.out_degree, self.n, self.window,
+                                   swarm.robust, swarm.step_timeout, swarm.msg_wait, swarm.round_wait, swarm.max_rounds)
         self.net: AgentNet | None = None
         self.version: int | None = None
         self.batches = 0
         self._expect: tuple[int, int] | None = None  # (batch, rows) of the batch being run
-        self._max_rounds = swarm.max_rounds  # the running batch's round cap (its `episodes` payload says)
         self._lock = threading.Lock()
         self._high = -1  # the highest batch id taken into the mailbox: anything not above it is old (or replayed)
         self._newest_weights = -1
         self._check_weights = WeightsCheck()
         self.consumed = -1  # the last step of the running batch whose messages were taken
-        self.round_at: tuple[int, int] | None = None  # (batch, round) of the consensus round being run
-        self.agreed = -1  # the last batch whose consensus ended here
         self.heard: dict[int, float] = {}  # when each in-neighbour was last heard from in this batch
-        self.lost = {"msg": 0, "consensus": 0}  # in-neighbours' payloads given up on after --msg-wait
+        self.lost_msgs = 0  # in-neighbours' step messages given up on after --msg-wait
         self._last_msg: dict[int, torch.Tensor] = {}
 
     # ------------------------------------------------------------------------------- the bus
@@ -87,12 +83,8 @@ class AgentNode(BusNode):
         run, i = self.run, self.i
         subs = [Sub(keys.episodes(run), "episodes", self._on_episodes), Sub(keys.control(run), "control", self._on_control),
                 Sub(keys.weights(run), "weights", self._on_weights)]
-        for j in self.ins:
-            subs += [Sub(keys.agent_msg(run, j), "msg", self._on_msg, j),
-                     Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)]
-        if lossy(self):  # a stopped node lingers until it sees its out-neighbours stopped too (agents/agreement.py)
-            subs += [Sub(keys.agent_consensus(run, j), "consensus", self._on_consensus, j)
-                     for j in self.graph.out_neighbours(i) if j not in self.ins]
+        subs += [Sub(keys.agent_msg(run, j), "msg", self._on_msg, j) for j in self.ins]
+        subs += [Sub(keys.agent_consensus(run, j), "consensus", self.agreement.on_payload, j) for j in self.agreement.listens_to()]
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
                    "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i)),
                    "trace": Pub(keys.agent_trace(run, i), drop=True), "rounds": Pub(keys.agent_rounds(run, i), drop=True)}, subs, session=session)
@@ -108,7 +100,8 @@ class AgentNode(BusNode):
     def on_alive(self, who: tuple[str, int], alive: bool) -> None:
         if who == ("world", 0) and not alive:  # a restarted world counts its batches from 0 again
             with self._lock:
-                self._high, self._expect, self.agreed, self.round_at = -1, None, -1, None
+                self._high, self._expect = -1, None
+            self.agreement.reset()
         super().on_alive(who, alive)
 
     def _on_control(self, msg: dict) -> None:
@@ -128,16 +121,17 @@ class AgentNode(BusNode):
         old = sorted(k[1] for k in self.box.keys() if k[0] == "weights")[:-3]  # keep the 3 newest
         self.box.discard(lambda k: k[0] == "weights" and k[1] in old)
 
-    def _check(self, batch: int, t: torch.Tensor, width: int | None, what: str) -> None:
+    def check(self, batch: int, t: torch.Tensor, width: str, what: str) -> None:
         """Check a per-batch tensor as far as this agent can tell now (WireError if it does not fit).
 
-        Its width is the network's (message size or classes) once weights are loaded; its rows are
-        known for the batch being run. Payloads of later batches are kept until that batch starts,
+        Its width is the network's `width` ("message" size or "classes") once weights are loaded; its rows
+        are known for the batch being run. Payloads of later batches are kept until that batch starts,
         when `_run_batch` filters them again; payloads of earlier batches (an aborted one) are dropped.
         """
         expect = self._expect
         if expect is not None and batch < expect[0]:
             raise wire.WireError(f"{what}: batch {batch}, older than batch {expect[0]} being run")
+        width = getattr(self.net.cfg, width) if self.net is not None else None
         if width is not None and t.shape[1] != width:
             raise wire.WireError(f"{what}: {t.shape[1]} columns, the network's is {width}")
         if expect is not None and batch == expect[0] and t.shape[0] != expect[1]:
@@ -146,43 +140,16 @@ class AgentNode(BusNode):
             raise wire.WireError(f"{what}: non-finite values")
 
     def _on_msg(self, msg: dict) -> None:
-        if not 0 <= msg["step"] < MAX_STEPS:
+        if not 0 <= msg["step"] < MAX_HORIZON:  # a later step could only pile up
             raise wire.WireError(f"step {msg['step']} out of range")
-        width = self.net.cfg.message if self.net is not None else None
         b, t, j = msg["batch"], msg["step"], msg["sender"]
-        self._check(b, msg["message"], width, f"message of agent {j}")
+        self.check(b, msg["message"], "message", f"message of agent {j}")
         if self._expect is not None and b == self._expect[0]:
             self.heard[j] = time.monotonic()  # alive, even if this copy is refused below as late or a duplicate
             if t <= self.consumed:
                 raise wire.WireError(f"message of agent {j}: batch {b} step {t} was already taken (a duplicate?)")
         if self.box.append(("msg", b, t, j), msg["message"]):
             raise wire.WireError(f"message of agent {j}: more than 16 candidates for batch {b} step {t}")
-
-    def _on_consensus(self, msg: dict) -> None:
-        if not 0 <= msg["round"] <= self._max_rounds + 1:
-            raise wire.WireError(f"round {msg['round']} out of range")
-        width = self.net.cfg.classes if self.net is not None else None
-        what = f"consensus payload of agent {msg['sender']}"
-        if not all(tuple(msg[f].shape) == tuple(msg["sigma_y"].shape) for f in ("max", "min")):
-            raise wire.WireError(f"{what}: sigma_y, max and min differ in shape")
-        for f in ("sigma_y", "max", "min"):
-            self._check(msg["batch"], msg[f], width, what)
-        if not bool(torch.isfinite(msg["sigma_z"]).all()):
-            raise wire.WireError(f"{what}: non-finite sigma_z")
-        b, j, at = msg["batch"], msg["sender"], self.round_at
-        if b <= self.agreed:
-            raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
-        if j in self.ins and not msg["done"]:  # alive: a neighbour that lags is not dead, though its old round is dropped
-            self.heard[j] = time.monotonic()
-        if at is not None and b == at[0] and msg["round"] < at[1] and not msg["done"]:
-            raise wire.WireError(f"{what}: round {msg['round']}, older than round {at[1]} being run")
-        if msg["done"]:  # a stopped node's final payload, republished while its out-neighbours may run
-            self.box.put(("seen-done", b, j), True)
-            if j in self.ins:
-                self.box.append(("done", b, j), msg)
-        elif j in self.ins:  # (an out-neighbour's running rounds are not for this node: only its `done` is)
-            if self.box.append(("cons", b, j, msg["round"]), msg):
-                raise wire.WireError(f"{what}: more than 16 candidates for batch {b} round {msg['round']}")
 
     def _query_weights(self) -> None:
         self.ask(keys.weights(self.run), "weights", self._on_weights, self.swarm.weights_timeout)
@@ -205,7 +172,7 @@ class AgentNode(BusNode):
             log.info("agent %d: stop (%s) after %d batches", self.i, stop, self.batches)
             if self.swarm.msg_wait > 0:
                 log.info("agent %d: lost after --msg-wait %g s: %d step messages (replaced by %s), %d consensus payloads",
-                         self.i, self.swarm.msg_wait, self.lost["msg"], self.swarm.msg_substitute, self.lost["consensus"])
+                         self.i, self.swarm.msg_wait, self.lost_msgs, self.swarm.msg_substitute, self.agreement.lost)
             return 0
         finally:
             self.close()
@@ -228,12 +195,45 @@ class AgentNode(BusNode):
 
         return check
 
+    # ----------------------------------------------------- the port of agents/agreement.py's driver
+
+    def file(self, key, value, candidates: bool = True) -> bool:
+        if not candidates:
+            self.box.put(key, value)
+            return False
+        return self.box.append(key, value)
+
+    def take(self, predicate):
+        return self.box.take(predicate)
+
+    def mark_heard(self, j: int) -> None:
+        self.heard[j] = time.monotonic()
+
+    def silent(self, among: list[int]) -> list[int]:
+        """The in-neighbours among `among` not heard from for --step-timeout: dead, under lossy links."""
+        now = time.monotonic()
+        return [j for j in among if now - self.heard.get(j, 0.0) > self.swarm.step_timeout]
+
+    def wait_in_batch(self, batch: int, ready, timeout: float, what=None):
+        return self.wait(self._in_batch(batch, ready), timeout, what, BatchError)
+
+    def wait_lossy(self, batch: int, ready, wait: float, missing, dead):
+        """The lossy-wait rule of step messages and consensus rounds alike: what came within `wait` s, else
+        None (the caller counts the loss); BatchError(dead(js)) when a missing in-neighbour j has sent
+        nothing at all for --step-timeout (it is dead, not lossy)."""
+        got = self.wait(self._in_batch(batch, ready), wait)
+        if got is None:
+            silent = self.silent(missing())
+            if silent:
+                raise BatchError(dead(silent))
+        return got
+
     def _run_batch(self, ep: dict) -> None:
         b = ep["batch"]
-        for key, value in self.box.take(lambda k: k[0] in ("msg", "cons", "abort", "done", "seen-done") and k[1] != b):
-            if key[0] in ("msg", "cons"):  # candidates of a batch this agent will not run (aborted, or never sent)
-                for _ in value:
-                    self.drops.drop({"msg": "msg", "cons": "consensus"}[key[0]], f"batch {key[1]}: not run here")
+        for key, value in self.box.take(lambda k: k[0] in ("msg", "abort") and k[1] != b):
+            for _ in value if key[0] == "msg" else ():  # candidates of a batch this agent will not run (aborted, or never sent)
+                self.drops.drop("msg", f"batch {key[1]}: not run here")
+        self.agreement.forget(b)
         self.consumed, self._last_msg = -1, {}
         self.heard = {j: time.monotonic() for j in self.ins}
         try:
@@ -241,7 +241,7 @@ class AgentNode(BusNode):
             fits_network(ep, self.net.cfg)  # the rest was checked on arrival (_on_episodes)
             self._wait_receivers(ep)
             rows = ep["poses0"].shape[0] * ep["poses0"].shape[1]
-            self._expect, self._max_rounds = (b, rows), ep["max_rounds"]
+            self._expect, self.agreement.max_rounds = (b, rows), ep["max_rounds"]
             watched = self._watched(b)
             t0 = time.perf_counter()
             traj = run_episodes(self.net, ep, self.i, self.mix, len(self.ins),
@@ -251,7 +251,7 @@ class AgentNode(BusNode):
             t1 = time.perf_counter()
             traced = traced_rows(rows, self.swarm.trace if watched else 0)
             ratios: list[torch.Tensor] | None = [] if len(traced) else None
-            cons = self.agree(b, traj.q, ep["tol"], ep["max_rounds"], ratios, len(traced))
+            cons = self.agreement.agree(b, traj.q, ep["tol"], ep["max_rounds"], ratios, len(traced))
             t2 = time.perf_counter()
             if len(traced):  # maic watch draws the consensus of the traced episodes from this
                 self.publish("rounds", batch=b, rows=traced, ratio=torch.stack(ratios) if ratios else
@@ -361,39 +361,27 @@ class AgentNode(BusNode):
         if self.swarm.msg_wait > 0:
             got = self._lossy_inbox(b, t, want, ready, (rows, n_m))
         else:
-            got = self.wait(self._in_batch(b, ready), self.swarm.step_timeout, missing, BatchError)
+            got = self.wait_in_batch(b, ready, self.swarm.step_timeout, missing)
         self.consumed = t
         return torch.stack(got, dim=1)
-
-    def silent(self, among: list[int]) -> list[int]:
-        """The in-neighbours among `among` not heard from for --step-timeout: dead, under lossy links."""
-        now = time.monotonic()
-        return [j for j in among if now - self.heard.get(j, 0.0) > self.swarm.step_timeout]
 
     def _lossy_inbox(self, b: int, t: int, want: list, ready, shape: tuple[int, int]) -> list[torch.Tensor]:
         """--msg-wait: what came within it; a message still missing is lost and replaced (--msg-substitute);
         an in-neighbour not heard from at all for --step-timeout is dead (BatchError)."""
-        got = self.wait(self._in_batch(b, ready), self.swarm.msg_wait)
+        got = self.wait_lossy(b, ready, self.swarm.msg_wait, lambda: [k[3] for k in want if self.box.get(k) is None],
+                              lambda dead: f"agent {self.i}: batch {b} step {t}: nothing from agent {', '.join(map(str, dead))} "
+                                           f"for {self.swarm.step_timeout:g} s (key {keys.agent_msg(self.run, dead[0])})")
         if got is None:
             have = {k: self.box.pop(k) for k in want}  # under the wait's checks: only messages that fit are left
-            dead = self.silent([k[3] for k, m in have.items() if m is None])
-            if dead:
-                raise BatchError(f"agent {self.i}: batch {b} step {t}: nothing from agent {', '.join(map(str, dead))} "
-                                 f"for {self.swarm.step_timeout:g} s (key {keys.agent_msg(self.run, dead[0])})")
             got = []
             for k, m in have.items():
                 if isinstance(m, list):  # candidates that arrived after the wait's last look
                     m = next((x for x in m if tuple(x.shape) == shape), None)
                 if m is None:
-                    self.lost["msg"] += 1
+                    self.lost_msgs += 1
                     last = self._last_msg.get(k[3]) if self.swarm.msg_substitute == "last" else None
                     m = last if last is not None else torch.zeros(shape)
                 got.append(m)
         for k, m in zip(want, got):
             self._last_msg[k[3]] = m
         return got
-
-    def agree(self, b: int, q: torch.Tensor, tol: float, max_rounds: int,
-              record: list[torch.Tensor] | None = None, rows: int = 0) -> Consensus:
-        """Ratio consensus on q (G, M) with the in-neighbours: agents/agreement.py."""
-        return agreement.agree(self, b, q, tol, max_rounds, record, rows)

@@ -15,7 +15,7 @@ from agents.config import ModelConfig
 from agents.net import AgentNet
 from bus.wire import WireError
 
-MAX_HORIZON = 10_000  # agents/node.py's MAX_STEPS: no message can name a later step
+MAX_HORIZON = 10_000  # steps per episode at most: a step message naming a later step is dropped (agents/node.py)
 MAX_ROUNDS = 1_000_000
 
 
@@ -80,14 +80,24 @@ class WeightsCheck:
         return cfg
 
 
-def trajectory_fits(p: dict, ep: dict, cfg: ModelConfig) -> str:
-    """Why agent p['sender']'s trajectory does not fit the batch `ep` ('' when it fits)."""
-    B, R = ep["poses0"].shape[:2]
-    G, T = B * R, ep["horizon"]
-    want = {"poses": (T, G, 2), "actions": (T - 1, G), "log_prob": (G,), "q": (G, cfg.classes)}
+def trajectory_shape_error(p: dict, horizon: int, rows: int, classes: int) -> str:
+    """Why one agent's trajectory tensors do not have the shapes of a batch of `rows` episodes of
+    `horizon` steps ('' when they do): poses (T, G, 2), actions (T−1, G), log_prob (G,), q (G, M)."""
+    T, G = horizon, rows
+    want = {"poses": (T, G, 2), "actions": (T - 1, G), "log_prob": (G,), "q": (G, classes)}
     for name, shape in want.items():
         if tuple(p[name].shape) != shape:
             return f"{name} of shape {tuple(p[name].shape)}, expected {shape}"
+    return ""
+
+
+def trajectory_fits(p: dict, ep: dict, cfg: ModelConfig) -> str:
+    """Why agent p['sender']'s trajectory does not fit the batch `ep` ('' when it fits)."""
+    B, R = ep["poses0"].shape[:2]
+    G = B * R
+    wrong = trajectory_shape_error(p, ep["horizon"], G, cfg.classes)
+    if wrong:
+        return wrong
     if p["policy"] != ep["policy"]:
         return f"policy {p['policy']}, the batch's is {ep['policy']}"
     if not (bool(torch.isfinite(p["log_prob"]).all()) and bool(torch.isfinite(p["q"]).all())):

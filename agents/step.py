@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from agents.net import PERCEPTION_MODULES, AgentNet
+from bus.wire import POLICIES
 
 
 class AgentState(NamedTuple):
@@ -112,7 +113,7 @@ def step(
     return StepOut(AgentState(h, c, hd, cd), net.message(h) if send else None, logits)
 
 
-CHOICES = ("sample", "greedy", "replay")
+CHOICES = tuple(p for p in POLICIES if p != "uniform") + ("replay",)  # a random walk draws no action from π
 
 
 def choose(logits: torch.Tensor, how: str, generator: torch.Generator | None = None,

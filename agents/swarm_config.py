@@ -15,8 +15,8 @@ from agents.config import DictConfig
 from bus import faults, keys
 from bus.faults import FaultSpec
 from bus.session import DEFAULT_HUB, BusConfig
+from bus.wire import POLICIES
 
-POLICIES = ("greedy", "sample", "uniform")  # learner/evaluate.py's EVAL_POLICIES
 GROUPS = {  # --help section titles, in order
     "model": "model (the task and the network; saved in the checkpoint)",
     "training": "training",

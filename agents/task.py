@@ -43,7 +43,8 @@ import torch.nn.functional as F
 from gymnasium import spaces
 
 from agents import world
-from agents.graph import Graph, check_graph, load_graph
+from agents.graph import check_graph, load_graph
+from agents.task_spec import TaskSpec
 from agents.world_env import ImageClassificationEnv
 
 REWARDS = ("correct", "neg-ce", "l2")
@@ -100,20 +101,12 @@ class TaskCore:
     sender points at an extra all-zero row, so zero-padding costs nothing.
     """
 
-    def __init__(
-        self,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        classes: int,
-        n_agents: int,
-        window: int,
-        stride: int,
-        horizon: int,
-        graph: str | Graph,
-        message_size: int,
-        reward: str,
-        vote: str | None,
-    ):
+    def __init__(self, images: torch.Tensor, labels: torch.Tensor, spec: TaskSpec):
+        """`spec.classes` must be given (the task resolves it from the labels)."""
+        classes, n_agents, window, stride, horizon = spec.classes, spec.n_agents, spec.window, spec.stride, spec.horizon
+        graph, message_size, reward, vote = spec.graph, spec.message_size, spec.reward, spec.vote
+        if classes is None:
+            raise ValueError("TaskCore needs spec.classes")
         if message_size < 0:
             raise ValueError(f"message_size must be >= 0 (0 = no messages), got {message_size}")
         if horizon < 1:
@@ -197,32 +190,19 @@ class ImageClassificationTask(ImageClassificationEnv):
 
     metadata = {"name": "maic_classify_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
-    def __init__(
-        self,
-        images: torch.Tensor | np.ndarray,
-        labels: torch.Tensor | np.ndarray,
-        n_agents: int = 2,
-        window: int = 4,
-        stride: int = 0,
-        horizon: int = 7,
-        graph: str | Graph = "complete",
-        message_size: int = 12,
-        layout: str = "inner",
-        reward: str = "correct",
-        vote: str | None = None,
-        classes: int | None = None,
-        render_mode: str | None = None,
-    ):
-        super().__init__(images, labels, n_agents, window, stride, horizon, layout, render_mode)
-        if classes is None:
-            classes = int(self.labels.max()) + 1
+    def __init__(self, images: torch.Tensor | np.ndarray, labels: torch.Tensor | np.ndarray, spec: TaskSpec | None = None,
+                 render_mode: str | None = None, **options: Any):
+        """`spec` (agents/task_spec.py), or its fields as keywords (n_agents=3, reward="l2", ...)."""
+        spec = TaskSpec.of(spec, **options)
+        super().__init__(images, labels, spec, render_mode)
+        classes = spec.classes if spec.classes is not None else int(self.labels.max()) + 1
         if self.labels.min() < 0 or self.labels.max() >= classes:
             raise ValueError(f"labels must lie in 0..{classes - 1}, got {int(self.labels.min())}..{int(self.labels.max())}")
+        self.spec = TaskSpec.of(spec, classes=classes)
         self.classes = classes
-        self.core = TaskCore(self.images, self.labels, classes, n_agents, window, stride, horizon, graph,
-                             message_size, reward, vote)
-        self.graph, self.vote, self.reward_kind = self.core.graph, self.core.vote, reward
-        self.message_size = message_size
+        self.core = TaskCore(self.images, self.labels, self.spec)
+        self.graph, self.vote, self.reward_kind = self.core.graph, self.core.vote, spec.reward
+        self.message_size = spec.message_size
         obs, act = task_spaces(self.core)
         self.observation_spaces = {a: obs for a in self.possible_agents}
         self.action_spaces = {a: act for a in self.possible_agents}

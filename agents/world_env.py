@@ -24,6 +24,7 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from agents import world
+from agents.task_spec import TaskSpec
 
 # Outline colours for render(), one per agent, cycled.
 _COLOURS = np.array(
@@ -37,27 +38,23 @@ class ImageClassificationEnv(ParallelEnv):
 
     metadata = {"name": "maic_image_v0", "render_modes": ["rgb_array"]}
 
-    def __init__(
-        self,
-        images: torch.Tensor | np.ndarray,
-        labels: torch.Tensor | np.ndarray,
-        n_agents: int = 2,
-        window: int = 4,
-        stride: int = 0,
-        horizon: int = 7,
-        layout: str = "inner",
-        render_mode: str | None = None,
-    ):
-        images, labels = self._check_arguments(images, labels, n_agents, window, stride, horizon, layout, render_mode)
+    def __init__(self, images: torch.Tensor | np.ndarray, labels: torch.Tensor | np.ndarray, spec: TaskSpec | None = None,
+                 render_mode: str | None = None, **options: Any):
+        """`spec` (agents/task_spec.py), or its fields as keywords (n_agents=3, window=8, ...): the world reads
+        the agents, window, stride, horizon and layout."""
+        spec = TaskSpec.of(spec, **options)
+        images, labels = self._check_arguments(images, labels, spec, render_mode)
         channels, height, width = images.shape[1:]
+        n_agents, window = spec.n_agents, spec.window
 
+        self.spec = spec
         self.images = images
         self.labels = labels
         self.n_agents = n_agents
         self.window = window
-        self.stride = stride if stride > 0 else window
-        self.horizon = horizon
-        self.layout = layout
+        self.stride = spec.stride if spec.stride > 0 else window
+        self.horizon = spec.horizon
+        self.layout = spec.layout
         self.render_mode = render_mode
         self.channels, self.height, self.width = channels, height, width
 
@@ -213,7 +210,7 @@ class ImageClassificationEnv(ParallelEnv):
             if a in self.agents
         }
 
-    def _check_arguments(self, images, labels, n_agents, window, stride, horizon, layout, render_mode):
+    def _check_arguments(self, images, labels, spec: TaskSpec, render_mode):
         """The constructor's arguments as (B, C, H, W) float32 images and (B,) labels, or a ValueError
         naming the first bad one; a bad layout fails here rather than at the first reset."""
         images = torch.as_tensor(images).detach().to("cpu", torch.float32).contiguous()
@@ -226,6 +223,7 @@ class ImageClassificationEnv(ParallelEnv):
             raise ValueError("no images")
         if not torch.isfinite(images).all() or images.min() < 0 or images.max() > 1:
             raise ValueError("images must be floats in [0, 1]")
+        n_agents, window, stride, horizon, layout = spec.n_agents, spec.window, spec.stride, spec.horizon, spec.layout
         if n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {n_agents}")
         if horizon < 1:

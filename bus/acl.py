@@ -26,6 +26,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
+from bus import keys
+
 ALIVE_WATCH = ["declare_liveliness_subscriber", "liveliness_query"]
 
 
@@ -41,17 +43,17 @@ def _say(rid: str, key_exprs: list[str]) -> list[dict]:
     return [_rule(f"{rid}-put", ["put"], "ingress", key_exprs)]
 
 
-def _alive(base: str, rid: str, token: str | None) -> list[dict]:
+def _alive(run: str, rid: str, token: str | None) -> list[dict]:
     """Watch every liveliness token of the run; hold `token` (None: hold none)."""
-    out = [_rule(f"{rid}-alive-watch", ALIVE_WATCH, "ingress", [f"{base}/alive/**"]),
-           _rule(f"{rid}-alive-see", ["liveliness_token", "reply"], "egress", [f"{base}/alive/**"])]
+    out = [_rule(f"{rid}-alive-watch", ALIVE_WATCH, "ingress", [keys.alive_all(run)]),
+           _rule(f"{rid}-alive-see", ["liveliness_token", "reply"], "egress", [keys.alive_all(run)])]
     if token is not None:
         out.append(_rule(f"{rid}-alive-own", ["liveliness_token"], "ingress", [token]))
     return out
 
 
-def _discover(base: str, rid: str) -> list[dict]:
-    return [_rule(f"{rid}-discover", ["declare_subscriber", "declare_queryable"], "egress", [f"{base}/**"])]
+def _discover(run: str, rid: str) -> list[dict]:
+    return [_rule(f"{rid}-discover", ["declare_subscriber", "declare_queryable"], "egress", [keys.run_all(run)])]
 
 
 def _ask(rid: str, key_exprs: list[str]) -> list[dict]:
@@ -66,24 +68,23 @@ def _answer(rid: str, key_exprs: list[str]) -> list[dict]:
 
 
 def role_rules(run: str, ins: Sequence[Sequence[int]]) -> dict[str, list[dict]]:
-    """identity -> its allow rules, for a run whose agent i has in-neighbours ins[i]."""
-    base = f"maic/{run}"
-    weights, status = f"{base}/learner/weights", f"{base}/learner/status"
+    """identity -> its allow rules, for a run whose agent i has in-neighbours ins[i]; every key from bus/keys.py."""
+    weights, status = keys.weights(run), keys.status(run)
     out = {
-        "world": _say("world", [f"{base}/world/**"]) + _hear("world", [f"{base}/agent/*/result", status])
-                 + _ask("world", [status]) + _alive(base, "world", f"{base}/alive/world/0") + _discover(base, "world"),
+        "world": _say("world", [keys.world_all(run)]) + _hear("world", [keys.agent_results(run), status])
+                 + _ask("world", [status]) + _alive(run, "world", keys.alive(run, "world")) + _discover(run, "world"),
         "learner": _say("learner", [weights, status]) + _answer("learner", [weights, status])
-                   + _hear("learner", [f"{base}/world/**", f"{base}/learner/trajectories/*"])
-                   + _alive(base, "learner", f"{base}/alive/learner/0") + _discover(base, "learner"),
-        "supervisor": _alive(base, "supervisor", f"{base}/alive/supervisor/0"),
-        "observer": _hear("observer", [f"{base}/**"]) + _ask("observer", [status]) + _alive(base, "observer", None),
+                   + _hear("learner", [keys.world_all(run), keys.trajectories(run)])
+                   + _alive(run, "learner", keys.alive(run, "learner")) + _discover(run, "learner"),
+        "supervisor": _alive(run, "supervisor", keys.alive(run, "supervisor")),
+        "observer": _hear("observer", [keys.run_all(run)]) + _ask("observer", [status]) + _alive(run, "observer", None),
     }
     for i, srcs in enumerate(ins):
         rid = f"agent-{i}"
-        heard = [f"{base}/world/**", weights, status]
-        heard += [f"{base}/agent/{int(j)}/{what}" for j in srcs for what in ("msg", "consensus")]
-        out[rid] = (_say(rid, [f"{base}/agent/{i}/**", f"{base}/learner/trajectories/{i}"]) + _hear(rid, heard)
-                    + _ask(rid, [weights, status]) + _alive(base, rid, f"{base}/alive/agent/{i}") + _discover(base, rid))
+        heard = [keys.world_all(run), weights, status]
+        heard += [key(run, j) for j in srcs for key in (keys.agent_msg, keys.agent_consensus)]
+        out[rid] = (_say(rid, [keys.agent_own(run, i), keys.trajectory(run, i)]) + _hear(rid, heard)
+                    + _ask(rid, [weights, status]) + _alive(run, rid, keys.alive(run, "agent", i)) + _discover(run, rid))
     return out
 
 

@@ -10,6 +10,7 @@
     maic/<run>/learner/weights           learner -> agents            versioned weights (also a queryable)
     maic/<run>/learner/status            learner -> world, anyone     version, last batch, replay check (also a queryable)
     maic/<run>/alive/<role>/<i>          liveliness tokens: role in world, agent, learner, supervisor
+                                         (the observer, `maic watch`, holds none: it only listens)
     maic/<run>/agent/<i>/trace           agent i -> watchers          per step: poses, actions, class scores of a few episodes
     maic/<run>/agent/<i>/rounds          agent i -> watchers          per traced batch: those episodes' ratio estimate per round
 
@@ -20,7 +21,7 @@ from __future__ import annotations
 import re
 
 ROOT = "maic"
-ROLES = ("world", "agent", "learner", "supervisor")
+ROLES = ("world", "agent", "learner", "supervisor", "observer")  # every role a process of a run can have
 _RUN = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -33,6 +34,21 @@ def check_run(run: str) -> str:
 
 def _base(run: str) -> str:
     return f"{ROOT}/{check_run(run)}"
+
+
+def run_all(run: str) -> str:
+    """Every key of the run (the observer hears it all; publishers learn of listeners under it)."""
+    return f"{_base(run)}/**"
+
+
+def world_all(run: str) -> str:
+    """Every key the world publishes on: episodes, control, outcome."""
+    return f"{_base(run)}/world/**"
+
+
+def agent_own(run: str, i: int) -> str:
+    """Every per-agent key of agent i (msg, consensus, result, trace, rounds): what it alone may put on."""
+    return f"{_base(run)}/agent/{int(i)}/**"
 
 
 def episodes(run: str) -> str:

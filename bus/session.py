@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from bus import keys
+
 log = logging.getLogger("maic.bus")
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
@@ -86,7 +88,7 @@ def identity_of(role: str, index: int = 0) -> str:
 
 def identities(agents: int) -> list[str]:
     """Every identity of an N-agent swarm (the certificates `maic keys` writes besides the hub's)."""
-    return ["world", "learner", "supervisor", "observer"] + [identity_of("agent", i) for i in range(agents)]
+    return [identity_of(role) for role in keys.ROLES if role != "agent"] + [identity_of("agent", i) for i in range(agents)]
 
 
 def tls_files(folder: str, name: str) -> dict[str, str]:

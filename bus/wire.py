@@ -40,7 +40,7 @@ DTYPES = {
 _TORCH_NAMES = {t: name for name, (_, t) in DTYPES.items()}
 
 MODES = ("train", "eval")
-POLICIES = ("uniform", "sample", "greedy")
+POLICIES = ("greedy", "sample", "uniform")  # the behaviour policies a batch may name (one home: everyone imports these)
 COMMANDS = ("abort", "stop")
 HEADER = ("kind", "v", "run", "sender")
 

@@ -17,8 +17,9 @@ from typing import Sequence
 
 from agents.data import DataError
 from agents.graph import GraphError
-from agents.swarm_config import POLICIES, ConfigError
+from agents.swarm_config import ConfigError
 from bus.session import BusError
+from bus.wire import POLICIES
 from deploy import experiment_cli, keys, swarm_cli
 from deploy.flags import Parser, add_config_flags, check_eval_flags, config_from_args, eval_flags, write_predictions
 from deploy.watch import cli as watch_cli

@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Sequence
 
 from agents.data import data_dir
-from agents.swarm_config import GROUPS, POLICIES, ConfigError
+from agents.swarm_config import GROUPS, ConfigError
+from bus.wire import POLICIES
 from learner.config import TrainConfig
 
 

@@ -8,9 +8,11 @@ import torch
 from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
+from agents.seeds import eval_action_seed, eval_pose_seed
+from bus.wire import POLICIES
 from learner.rollout import rollout
 
-EVAL_POLICIES = ("greedy", "sample", "uniform")
+EVAL_POLICIES = POLICIES  # every behaviour policy a batch may name (bus/wire.py)
 
 
 @dataclass
@@ -22,13 +24,13 @@ class Evaluation:
 
 def eval_poses(cfg: WorldConfig, count: int, agents: int, height: int, width: int, seed: int) -> torch.Tensor:
     """Initial poses for evaluation; random layouts draw them from `seed`, so runs compare."""
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(eval_pose_seed(seed))
     return world.initial_poses(cfg.layout, count, agents, height, width, cfg.window, gen)
 
 
 def action_generator(seed: int, device: torch.device | str = "cpu") -> torch.Generator:
     """The generator of an evaluation's sampled or random-walk actions: seeded apart from the poses'."""
-    return torch.Generator(device=device).manual_seed(seed + 1)
+    return torch.Generator(device=device).manual_seed(eval_action_seed(seed))
 
 
 def eval_setup(cfg: WorldConfig, images: torch.Tensor, agents: int, seed: int) -> tuple[torch.Tensor, torch.Generator]:

@@ -15,6 +15,7 @@ import torch
 
 from agents.config import WorldConfig
 from agents.net import AgentNet
+from agents.payloads import trajectory_shape_error
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import Rollout, rollout
 
@@ -53,10 +54,9 @@ def join(batch: int, image_ids: torch.Tensor, images: torch.Tensor, labels: torc
     T = parts[0]["poses"].shape[0]
     M = parts[0]["q"].shape[-1]
     for i, p in enumerate(parts):
-        want = {"poses": (T, G, 2), "actions": (T - 1, G), "log_prob": (G,), "q": (G, M)}
-        for name, shape in want.items():
-            if tuple(p[name].shape) != shape:
-                raise ValueError(f"batch {batch}: agent {i}'s {name} has shape {tuple(p[name].shape)}, expected {shape}")
+        wrong = trajectory_shape_error(p, T, G, M)
+        if wrong:
+            raise ValueError(f"batch {batch}: agent {i}'s {wrong}")
     actions = torch.stack([p["actions"] for p in parts], dim=-1).view(T - 1, B, R, N)
     poses = torch.stack([p["poses"] for p in parts], dim=2).view(T, B, R, N, 2)
     log_prob = torch.stack([p["log_prob"] for p in parts], dim=-1).sum(-1).view(B, R)

@@ -21,8 +21,9 @@ from agents import step as agent_step
 from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
+from bus import wire
 
-POLICIES = ("uniform", "sample", "greedy", "replay")
+POLICIES = wire.POLICIES + ("replay",)  # the behaviour policies, and the learner's replay of recorded moves
 
 
 class Rollout(NamedTuple):

@@ -15,17 +15,8 @@ from typing import Iterator
 import torch
 
 from agents import world
+from agents.seeds import epoch_seed, order_seed
 from learner.config import TrainConfig
-
-
-def order_seed(seed: int, epoch: int) -> int:
-    """Seed of epoch `epoch`'s shuffle of the training set."""
-    return seed * 7919 + epoch
-
-
-def epoch_seed(seed: int, epoch: int) -> int:
-    """Seed of epoch `epoch`'s draws: initial poses, T and N per batch (CPU) and actions (model device)."""
-    return seed * 1_000_003 + epoch
 
 
 def epoch_generator(cfg: TrainConfig, epoch: int, device: str = "cpu") -> torch.Generator:

@@ -90,13 +90,16 @@ class WorldNode(BusNode):
         b, rows = self._running
         if msg["batch"] != b:  # a replay, or a result that came after its batch was given up
             raise wire.WireError(f"result for batch {msg['batch']}, batch {b} is running")
-        c = msg["classes"]
-        if not msg["error"] and (tuple(c.shape) != (rows,) or (len(c) and not 0 <= int(c.min()) <= int(c.max()) < self.classes)):
-            raise wire.WireError(f"agent {msg['sender']} batch {b}: classes of shape {tuple(c.shape)} for {rows} episodes")
+        if not msg["error"] and not self._classes_fit(msg["classes"], rows):
+            raise wire.WireError(f"agent {msg['sender']} batch {b}: classes of shape {tuple(msg['classes'].shape)} for {rows} episodes")
         with self._status_lock:
             if self.box.get(("result", b, msg["sender"])) is not None:
                 raise wire.WireError(f"a second result of agent {msg['sender']} for batch {b}")
             self.box.put(("result", b, msg["sender"]), msg)
+
+    def _classes_fit(self, c: torch.Tensor, rows: int) -> bool:
+        """One class per episode of the batch, each within the dataset's classes."""
+        return tuple(c.shape) == (rows,) and (not len(c) or 0 <= int(c.min()) <= int(c.max()) < self.classes)
 
     def _on_status(self, msg: dict) -> None:
         """Keep the newest status: versions only rise, so an older one is a replay (dropped, counted)."""
@@ -212,12 +215,7 @@ class WorldNode(BusNode):
                 if r is None:
                     continue
                 if r["error"]:
-                    return f"agent {i} reported: {r['error']}"
-                c = r["classes"]
-                if tuple(c.shape) != (rows,) or (len(c) and (int(c.min()) < 0 or int(c.max()) >= self.classes)):
-                    del items[("result", b, i)]
-                    self.drops.drop("result", f"agent {i} batch {b}: classes of shape {tuple(c.shape)} for {rows} episodes")
-                    continue
+                    return f"agent {i} reported: {r['error']}"  # (the classes of the others were checked on arrival)
                 got.append(r)
             return got if len(got) == self.n else None
 

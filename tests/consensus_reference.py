@@ -164,7 +164,7 @@ def nodes_result(nodes: Sequence[RatioConsensusNode]) -> ConsensusResult:
 
 
 def agree_over_bus(graph, q: torch.Tensor, swarm, timeout: float) -> tuple[dict[int, object], list]:
-    """Every agent's own consensus (AgentNode.agree, agents/agreement.py) on q[i] (n, G, M), each in its own
+    """Every agent's own consensus (AgentNode.agreement, agents/agreement.py) on q[i] (n, G, M), each in its own
     thread, over one Zenoh hub opened here at swarm.hub: ({agent: Consensus, or the exception it raised},
     the nodes, for their counters). Threads still running after `timeout` s are left behind."""
     import threading
@@ -182,7 +182,7 @@ def agree_over_bus(graph, q: torch.Tensor, swarm, timeout: float) -> tuple[dict[
 
         def run(node):
             try:
-                results[node.i] = node.agree(0, q[node.i], swarm.tol, swarm.max_rounds)
+                results[node.i] = node.agreement.agree(0, q[node.i], swarm.tol, swarm.max_rounds)
             except Exception as exc:  # the caller's to report
                 results[node.i] = exc
 

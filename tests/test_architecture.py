@@ -68,3 +68,94 @@ def long_functions(path: Path) -> dict[str, int]:
 @pytest.mark.parametrize("package", PACKAGES)
 def test_long_functions_say_why(package):
     assert {k: v for p in modules(package) for k, v in long_functions(p).items()} == {}
+
+
+# ------------------------------------------------------------------------------ import circles
+
+
+def module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+def module_imports(path: Path, known: set[str]) -> set[str]:
+    """The project modules `path` imports anywhere (function bodies and TYPE_CHECKING blocks included):
+    `from a.b import c` names a.b.c when that is a module, else a.b."""
+    name = module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join(anchor + ([base] if base else []))
+            for alias in node.names:
+                full = f"{base}.{alias.name}"
+                out.add(full if full in known else base)
+    return {m for m in out if m in known and m != name}
+
+
+def import_graph() -> dict[str, set[str]]:
+    paths = [p for package in PACKAGES for p in modules(package)]
+    known = {module_name(p) for p in paths}
+    return {module_name(p): module_imports(p, known) for p in paths}
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                part.append(w)
+                if w == v:
+                    break
+            if len(part) > 1:
+                out.append(sorted(part))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_circles():
+    assert circles(import_graph()) == []
+
+
+def test_the_circle_finder_sees_a_circle(tmp_path):
+    a = tmp_path / "pkg" / "a.py"
+    a.parent.mkdir()
+    a.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg.b import B\n")
+    b = tmp_path / "pkg" / "b.py"
+    b.write_text("def f():\n    from pkg import a\n")
+    known = {"pkg", "pkg.a", "pkg.b"}
+    global ROOT
+    root, ROOT = ROOT, tmp_path
+    try:
+        graph = {"pkg.a": module_imports(a, known), "pkg.b": module_imports(b, known), "pkg.c": {"pkg.a"}}
+    finally:
+        ROOT = root
+    assert graph["pkg.a"] == {"pkg.b"} and graph["pkg.b"] == {"pkg.a"}
+    assert circles(graph) == [["pkg.a", "pkg.b"]]

@@ -91,12 +91,12 @@ def test_a_lagging_neighbour_is_alive_though_its_old_rounds_and_late_messages_ar
     node = AgentNode(0, load_graph("complete", 3), swarm)
     node.heard = {1: 0.0, 2: 0.0}  # last heard long ago: both silent by now
     assert node.silent([1, 2]) == [1, 2]
-    node.round_at = (0, 50)
+    node.agreement.round_at = (0, 50)
     z = torch.zeros(4, 10, dtype=torch.float64)
     old = {"sender": 1, "batch": 0, "round": 7, "sigma_y": z, "sigma_z": torch.ones(4, 1, dtype=torch.float64),
            "max": z, "min": z, "complete": False, "done": False, "converged": False, "spread": 1.0}
     with pytest.raises(WireError, match="older than round 50"):
-        node._on_consensus(old)
+        node.agreement.on_payload(old)
     assert node.silent([1, 2]) == [2]
     node._expect, node.consumed = (0, 4), 3
     with pytest.raises(WireError, match="already taken"):

@@ -1,0 +1,36 @@
+"""Every seed maic derives from a run's `--seed`, in one place, so that the drivers that must draw the
+same numbers (the vectorized trainer, the world process, each agent process, the evaluator and the
+experiments) cannot drift apart: change a derivation here and every one of them follows.
+
+The two multipliers are primes, so the derived seeds of different (epoch, batch, agent) do not collide
+for any run of practical length.
+"""
+from __future__ import annotations
+
+EPOCH_PRIME = 1_000_003  # seeds of per-epoch and per-batch draws
+ORDER_PRIME = 7919  # seeds of the epoch's image order, and the batch's offset in an agent's draws
+
+
+def order_seed(seed: int, epoch: int) -> int:
+    """Epoch `epoch`'s shuffle of the training set."""
+    return seed * ORDER_PRIME + epoch
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    """Epoch `epoch`'s draws: initial poses, T and N per batch (CPU) and actions (model device)."""
+    return seed * EPOCH_PRIME + epoch
+
+
+def agent_seed(seed: int, batch: int, agent: int) -> int:
+    """Agent `agent`'s action draws in episode batch `batch` of a swarm run seeded `seed` (agents/episode.py)."""
+    return (seed * EPOCH_PRIME + batch * ORDER_PRIME + agent) % (2**63)
+
+
+def eval_pose_seed(seed: int) -> int:
+    """An evaluation's random initial poses (learner/evaluate.py): the seed itself."""
+    return seed
+
+
+def eval_action_seed(seed: int) -> int:
+    """An evaluation's sampled or random-walk actions: seeded apart from its poses'."""
+    return seed + 1
