@@ -61,7 +61,7 @@ def run_episodes(
     gen = torch.Generator().manual_seed(agent_seed(ep["seed"], ep["batch"], agent))
     image_index = torch.arange(B).repeat_interleave(R)
     pose = poses0[:, :, agent].reshape(G, 2)
-    uniform = torch.randint(0, net.cfg.actions, (max(T - 1, 0), G), generator=gen) if not decide else None
+    uniform = agent_step.uniform_moves(T - 1, (G,), net.cfg.actions, gen) if not decide else None
 
     state = agent_step.initial_state(G, net.cfg.hidden)
     inbox = agent_step.zero_inbox(G, K, net.cfg.message)

@@ -138,6 +138,13 @@ def choose(logits: torch.Tensor, how: str, generator: torch.Generator | None = N
     return a, logp_all.gather(1, a[:, None]).squeeze(1)
 
 
+def uniform_moves(steps: int, rows: tuple[int, ...], actions: int, generator: torch.Generator | None,
+                  device: torch.device | str = "cpu") -> torch.Tensor:
+    """A random walk's moves (steps, *rows), uniform over the actions: the one draw that the trainer
+    (rows = (B, R, N)) and an agent process (rows = (G,)) both make."""
+    return torch.randint(0, actions, (max(steps, 0), *rows), generator=generator, device=device)
+
+
 def predict(net: AgentNet, state: AgentState) -> torch.Tensor:
     """q_i = predict(c_i(T)): each agent's class scores (rows, M), before consensus."""
     return net.predict(state.c)

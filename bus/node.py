@@ -69,9 +69,10 @@ class BusNode:
     # ------------------------------------------------------------------------------- opening
 
     def open(self, pubs: dict[str, Pub], subs: list[Sub], queryables: dict[str, Callable] | None = None,
-             alive_history: bool = True, session: Any = None) -> None:
+             alive_history: bool = True, session: Any = None, token: bool = True) -> None:
         """Open the session (or use `session`, several nodes in one process) and declare everything;
-        the liveliness token comes last, so whoever sees it also sees the subscribers before it."""
+        the liveliness token comes last, so whoever sees it also sees the subscribers before it
+        (`token=False`: none, for a process that only listens, like the observer of `maic watch`)."""
         import zenoh
 
         self.session = s = session if session is not None else open_session(self.bus)
@@ -82,7 +83,8 @@ class BusNode:
                       for x in subs]
         self._subs += [s.declare_queryable(key, cb) for key, cb in (queryables or {}).items()]
         self._subs.append(s.liveliness().declare_subscriber(keys.alive_all(self.run), self._on_alive, history=alive_history))
-        self._token = s.liveliness().declare_token(keys.alive(self.run, self.role, self.index))
+        if token:
+            self._token = s.liveliness().declare_token(keys.alive(self.run, self.role, self.index))
 
     def _faulty(self, sub: Sub) -> Callable[[dict], None]:
         """The handler of `sub` behind the injected faults of its link (sender → this node), if any."""
@@ -113,7 +115,9 @@ class BusNode:
         import zenoh
 
         who = keys.parse_alive(str(sample.key_expr))
-        if who is not None:
+        if who is None:
+            self.drops.drop("alive", f"not a liveliness key of run {self.run}", str(sample.key_expr))
+        else:
             self.on_alive(who, sample.kind == zenoh.SampleKind.PUT)
 
     def on_alive(self, who: tuple[str, int], alive: bool) -> None:

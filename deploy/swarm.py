@@ -28,7 +28,7 @@ from pathlib import Path
 from agents.graph import Graph
 from deploy.lifecycle import Shutdown, install
 from agents.swarm_config import SwarmConfig
-from bus import keys
+from bus.node import BusNode
 from bus.session import close_session, free_port, open_session
 from deploy.plan import FILE as PLAN_FILE
 from deploy.plan import SwarmPlan
@@ -177,7 +177,7 @@ def watcher(swarm: SwarmConfig, port: int) -> Child:
 
 def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -> int:
     swarm = plan.swarm
-    session = None
+    session, node = None, None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"
     elif swarm.tls:  # secure mode: a router hub over mutual TLS, the graph its access control
@@ -196,7 +196,9 @@ def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -
     folder = Path(plan.train.out) if plan.mode == "train" else Path(tempfile.mkdtemp(prefix="maic-swarm-"))
     try:
         path = plan.write(folder / PLAN_FILE)
-        token = session.liveliness().declare_token(keys.alive(swarm.run, "supervisor", 0)) if session else None
+        if session is not None:  # the supervisor's own token, on the hub's session (bus/node.py declares it)
+            node = BusNode(swarm.run, swarm.bus(), "supervisor")
+            node.open({}, [], session=session)
         log.info("maic swarm: %s, %d agents on graph %s, run %r, %s", plan.mode, plan.train.agents, plan.train.graph,
                  swarm.run, where)
         watch = watcher(swarm, watch_port) if watch_port >= 0 else None
@@ -205,8 +207,9 @@ def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -
         finally:
             if watch is not None:
                 shutdown([watch])
-        if token is not None:
-            token.undeclare()
+        if node is not None:
+            node.close()  # (the hub's session with it)
+            session = None
         if rc == 0:
             log.info("maic swarm: done")
         return rc

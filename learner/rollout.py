@@ -39,7 +39,7 @@ def uniform_actions(horizon: int, images: int, rollouts: int, agents: int, actio
                     generator: torch.Generator | None, device: torch.device | str) -> torch.Tensor:
     """A random walk's moves (T−1, B, R, N), drawn as rollout(policy="uniform") draws them: a
     figure or a baseline that redraws them with the same generator sees the same walks."""
-    return torch.randint(0, actions, (horizon - 1, images, rollouts, agents), generator=generator, device=device)
+    return agent_step.uniform_moves(horizon - 1, (images, rollouts, agents), actions, generator, device)
 
 
 def trajectory_poses(poses0: torch.Tensor, actions: torch.Tensor, cfg: WorldConfig, height: int, width: int) -> torch.Tensor:
