@@ -51,7 +51,7 @@ class AgentNode(BusNode):
     def __init__(self, index: int, graph: Graph, swarm: SwarmConfig, threads: int = 1):
         if not 0 <= index < graph.n:
             raise ValueError(f"agent id {index} is outside 0..{graph.n - 1} of graph {graph.source}")
-        super().__init__(swarm.run, swarm.bus(), "agent", index, owner=f"agent {index}", faults=swarm.fault_spec())
+        super().__init__(swarm.run, swarm.bus(graph.n), "agent", index, owner=f"agent {index}", faults=swarm.fault_spec())
         self.i = index
         self.graph = graph
         self.n = graph.n

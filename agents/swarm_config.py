@@ -14,9 +14,10 @@ from pathlib import Path
 from agents.config import DictConfig
 from bus import faults, keys
 from bus.faults import FaultSpec
-from bus.session import DEFAULT_HUB, BusConfig
+from bus.session import DEFAULT_HUB, MODES, BusConfig
 from bus.wire import POLICIES
 
+STAR_FROM = 32  # agents from which `--zenoh-mode auto` is a star of clients (measured: docs/SWARM.md, "At scale")
 GROUPS = {  # --help section titles, in order
     "model": "model (the task and the network; saved in the checkpoint)",
     "training": "training",
@@ -56,6 +57,10 @@ def _f(default, help_: str, group: str, **allowed):
 class SwarmConfig(DictConfig):
     run: str = _f("maic", "run name: the <run> in every key expression", "swarm")
     hub: str = _f(DEFAULT_HUB, "Zenoh endpoint of the hub every process connects to", "swarm")
+    zenoh_mode: str = _f("auto", "how the processes reach each other on the default loopback bus: peer (a mesh, N(N-1)/2 "
+                                 "links), client (a star of N client links through the router hub), or auto: peer below "
+                                 f"{STAR_FROM} agents, client from there (docs/SWARM.md measures both)", "swarm",
+                         choices=("auto",) + MODES)
     zenoh_config: str = _f("", "Zenoh JSON5 config file used as it is (default $ZENOH_CONFIG, else loopback)", "swarm")
     episodes: int = _f(64, "test images per episode batch in evaluation (one message per step carries them all)", "swarm", min=1)
     policy: str = _f("greedy", "evaluation policy", "swarm", choices=POLICIES)
@@ -70,6 +75,9 @@ class SwarmConfig(DictConfig):
     retries: int = _f(5, "times the world re-runs a failed episode batch before giving up", "faults", min=0)
     checkpoint_every: int = _f(10, "learner updates between checkpoints", "swarm", min=1)
     robust: bool = _f(False, "loss-robust ratio consensus (running sums); off: every round waits for every payload", "faults")
+    start: str = _f("fork", "how maic swarm starts its processes: forked from one server that imported torch and maic once "
+                            "(deploy/forkserver.py: fast, pages shared) or exec'd, each a fresh interpreter", "swarm",
+                    choices=("fork", "exec"))
     restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
     tls: str = _f("", "secure mode: a folder made by `maic keys`; every process is a client of the router hub over mutual "
                       "TLS and the hub enforces the graph (default: off; --hub then defaults to tls/127.0.0.1:7447)", "swarm")
@@ -86,8 +94,15 @@ class SwarmConfig(DictConfig):
     trace_every: int = _f(8, "trace one episode batch in N (batch id divisible by N, so that every agent traces the "
                              "same ones; 1 = every batch)", "swarm", min=1)
 
-    def bus(self, serve_hub: bool = False) -> BusConfig:
-        return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config, tls=self.tls)
+    def bus(self, agents: int, serve_hub: bool = False) -> BusConfig:
+        """The BusConfig of a process of an `agents`-agent swarm (the mode `auto` resolves by the size)."""
+        return BusConfig(hub=self.hub, serve_hub=serve_hub, zenoh_config=self.zenoh_config, tls=self.tls,
+                         mode=self.mode_for(agents))
+
+    def mode_for(self, agents: int) -> str:
+        if self.zenoh_mode != "auto":
+            return self.zenoh_mode
+        return "client" if agents >= STAR_FROM else "peer"
 
     def validate(self) -> "SwarmConfig":
         """Every option within what it allows, else a one-line ConfigError naming the flag."""

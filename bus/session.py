@@ -1,8 +1,11 @@
 """Zenoh sessions: the loopback default, JSON5 files for several hosts, and the open/close discipline.
 
-Loopback default (no set-up): peer mode, multicast scouting off, gossip on, every process connects
-to one hub endpoint (tcp/127.0.0.1:7447) and also listens on tcp/127.0.0.1:0 so that the peers
-gossip their addresses and mesh (data then flows peer to peer; the hub is only the rendezvous).
+Loopback default (no set-up), two shapes (`mode`): **peer**, multicast scouting off, gossip on, every
+process connects to one hub endpoint (tcp/127.0.0.1:7447) and also listens on tcp/127.0.0.1:0 so that
+the peers gossip their addresses and mesh (data then flows peer to peer; the hub is only the
+rendezvous; N processes hold N(N−1)/2 links); **client**, a star: the hub is a router and every other
+process one client link to it, through which all data is routed (N links; what large swarms use,
+docs/SWARM.md measures both).
 The hub is any session that listens on the hub endpoint (`serve_hub`): `maic swarm` hosts it in the
 supervisor; `maic world` hosts it by default when run alone. No zenohd binary is needed.
 
@@ -36,6 +39,7 @@ from bus import keys
 log = logging.getLogger("maic.bus")
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
+MODES = ("peer", "client")
 
 
 @dataclass
@@ -44,6 +48,7 @@ class BusConfig:
 
     hub: str = DEFAULT_HUB  # endpoint every process connects to
     serve_hub: bool = False  # listen on `hub` (this process is the rendezvous)
+    mode: str = "peer"  # "peer": a mesh by gossip; "client": a star of client links to a router hub (MODES)
     zenoh_config: str = ""  # a Zenoh JSON5 file used as it is (default: $ZENOH_CONFIG, else loopback)
     listen: str = "tcp/127.0.0.1:0"  # extra listener so that gossip can mesh the peers ("" = none)
     tls: str = ""  # secure mode: a folder made by `maic keys`; the session is a client of the router hub at `hub` over mTLS
@@ -68,13 +73,16 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
             raise BusError(f"zenoh config {path}: {exc}; fix the file or name another with --zenoh-config / $ZENOH_CONFIG") from None
     if cfg.tls:
         return secure_config(cfg)
+    if cfg.mode not in MODES:
+        raise BusError(f"zenoh mode {cfg.mode!r}: one of {', '.join(MODES)}")
+    star = cfg.mode == "client"
     conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("mode", json.dumps(("router" if cfg.serve_hub else "client") if star else "peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "true")
+    conf.insert_json5("scouting/gossip/enabled", "false" if star else "true")
     conf.insert_json5("scouting/delay", "0")  # peers start at once instead of scouting for 500 ms
     listen = [cfg.hub] if cfg.serve_hub else []
-    if cfg.listen:
+    if cfg.listen and not star:  # a client dials the router; only peers listen, to mesh
         listen.append(cfg.listen)
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps([] if cfg.serve_hub else [cfg.hub]))

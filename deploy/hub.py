@@ -26,7 +26,7 @@ def graph_rules(swarm: SwarmConfig, graph: Graph) -> dict:
 
 
 def open_secure_hub(swarm: SwarmConfig, graph: Graph):
-    session = open_hub(swarm.bus(), graph_rules(swarm, graph))
+    session = open_hub(swarm.bus(graph.n), graph_rules(swarm, graph))
     log.info("secure hub on %s: mutual TLS with the keys of %s, access control from graph %s", swarm.hub, swarm.tls,
              graph.source)
     return session

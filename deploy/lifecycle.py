@@ -46,9 +46,27 @@ def install(parent_pid: int = 0) -> None:
         threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watchdog", daemon=True).start()
 
 
+def alive(pid: int) -> bool:
+    """Whether process `pid` runs (a zombie does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:  # no /proc: the signal said it exists
+        return True
+
+
 def _watch_parent(parent_pid: int) -> None:
+    """The supervisor `parent_pid` is our parent (exec'd child), or the fork server's client (a forked
+    child, deploy/forkserver.py): either way, its end is ours."""
+    direct = os.getppid() == parent_pid
     while True:
-        if os.getppid() != parent_pid:
+        if (os.getppid() != parent_pid) if direct else not alive(parent_pid):
             logging.getLogger("maic").error("parent process %d is gone: shutting down", parent_pid)
             os.kill(os.getpid(), signal.SIGTERM)
             return

@@ -1,11 +1,12 @@
 """`maic swarm`: the world, N agents and the learner as OS processes on one machine, supervised.
 
 The supervisor hosts the Zenoh hub (a session listening on a free loopback port, so several swarms
-never meet), writes the run's plan (deploy/plan.py) once and starts every process with exec
-(`python -m deploy.cli agent|world|learner --plan FILE`),
-never a bare fork (a child forked after a session was opened hangs). Children run in their own
-session, so Ctrl-C reaches only the supervisor, which then shuts them down; each child also
-watches its parent and exits if the supervisor disappears, so nothing is orphaned.
+never meet), writes the run's plan (deploy/plan.py) once and starts every process
+(`maic agent|world|learner --plan FILE`) forked from a preloaded server that imported torch and maic
+once (deploy/forkserver.py; `--start exec`: each a fresh interpreter, `python -m deploy.cli ...`);
+never a bare fork of itself (a child forked after a session was opened hangs). Children run in their
+own session, so Ctrl-C reaches only the supervisor, which then shuts them down; each child also
+watches the supervisor and exits if it disappears, so nothing is orphaned.
 
 It ends when the world does: exit 0 after the others stopped too. Any other process that dies is
 restarted up to `restarts` times (the learner with --resume, from its checkpoint); otherwise, or
@@ -30,6 +31,7 @@ from deploy.lifecycle import Shutdown, install
 from agents.swarm_config import SwarmConfig
 from bus.node import BusNode
 from bus.session import close_session, free_port, open_session
+from deploy.forkserver import Forked
 from deploy.plan import FILE as PLAN_FILE
 from deploy.plan import SwarmPlan
 
@@ -52,13 +54,17 @@ def describe_exit(rc: int) -> str:
 class Child:
     name: str  # "world", "learner", "agent 3"
     argv: list[str]
-    proc: subprocess.Popen | None = None
+    proc: subprocess.Popen | Forked | None = None
     restarts: int = 0
     restart_argv: list[str] | None = None  # argv for a restart (the learner adds --resume)
+    fork: bool = False  # forked from the preloaded server (deploy/forkserver.py) instead of exec'd
 
     def start(self, restart: bool = False) -> None:
         argv = self.restart_argv if restart and self.restart_argv else self.argv
-        self.proc = subprocess.Popen(argv, start_new_session=True)
+        if self.fork:
+            self.proc = Forked(argv[3:])  # argv without `python -m deploy.cli`
+        else:
+            self.proc = subprocess.Popen(argv, start_new_session=True)
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
     @property
@@ -72,10 +78,12 @@ def command(role: str, *args: str) -> list[str]:
 
 def children(plan: SwarmPlan, path: Path) -> list[Child]:
     """The processes of a swarm: learner, agents 0..N−1, world, each reading the plan at `path`."""
+    fork = plan.swarm.start == "fork"
     learner = command("learner", "--plan", str(path))
-    out = [Child("learner", learner, restart_argv=learner + ["--resume"])]
-    out += [Child(f"agent {i}", command("agent", "--plan", str(path), "--id", str(i))) for i in range(plan.train.agents)]
-    out.append(Child("world", command("world", "--plan", str(path), "--no-serve-hub")))
+    out = [Child("learner", learner, restart_argv=learner + ["--resume"], fork=fork)]
+    out += [Child(f"agent {i}", command("agent", "--plan", str(path), "--id", str(i)), fork=fork)
+            for i in range(plan.train.agents)]
+    out.append(Child("world", command("world", "--plan", str(path), "--no-serve-hub"), fork=fork))
     return out
 
 
@@ -163,10 +171,10 @@ def launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) ->
         return 130
 
 
-def watcher(swarm: SwarmConfig, port: int) -> Child:
+def watcher(swarm: SwarmConfig, port: int, mode: str = "peer") -> Child:
     """`maic watch` beside the swarm: not supervised (its death only logs), stopped with the others."""
     port = port or free_port()
-    where = ["--zenoh-config", swarm.zenoh_config] if swarm.zenoh_config else ["--hub", swarm.hub]
+    where = ["--zenoh-config", swarm.zenoh_config] if swarm.zenoh_config else ["--hub", swarm.hub, "--zenoh-mode", mode]
     if swarm.tls:  # secure mode: the watcher is the observer, whom the hub lets receive only
         where += ["--tls", swarm.tls]
     child = Child("watch", command("watch", *where, "--run", swarm.run, "--port", str(port)))
@@ -190,18 +198,18 @@ def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -
     else:
         if swarm.hub == "auto":
             swarm.hub = f"tcp/127.0.0.1:{free_port()}"
-        session = open_session(swarm.bus(serve_hub=True))
+        session = open_session(swarm.bus(plan.train.agents, serve_hub=True))
         where = f"hub {swarm.hub}"
     # training writes the plan into its run folder; an evaluation has none, so a temporary one
     folder = Path(plan.train.out) if plan.mode == "train" else Path(tempfile.mkdtemp(prefix="maic-swarm-"))
     try:
         path = plan.write(folder / PLAN_FILE)
         if session is not None:  # the supervisor's own token, on the hub's session (bus/node.py declares it)
-            node = BusNode(swarm.run, swarm.bus(), "supervisor")
+            node = BusNode(swarm.run, swarm.bus(plan.train.agents), "supervisor")
             node.open({}, [], session=session)
         log.info("maic swarm: %s, %d agents on graph %s, run %r, %s", plan.mode, plan.train.agents, plan.train.graph,
                  swarm.run, where)
-        watch = watcher(swarm, watch_port) if watch_port >= 0 else None
+        watch = watcher(swarm, watch_port, swarm.mode_for(plan.train.agents)) if watch_port >= 0 else None
         try:
             rc = supervise(children(plan, path), swarm)
         finally:

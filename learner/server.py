@@ -46,7 +46,7 @@ class LearnerNode(BusNode):
     def __init__(self, cfg: TrainConfig, swarm: SwarmConfig, graph: Graph, net: AgentNet, version: int = 0,
                  train: bool = True, out: str | Path = "", last_batch: int = -1, optimizer_state: dict | None = None,
                  stage: int | None = None, note: str = ""):
-        super().__init__(swarm.run, swarm.bus(), "learner", 0)
+        super().__init__(swarm.run, swarm.bus(graph.n), "learner", 0)
         self.cfg = cfg
         self.swarm = swarm
         self.graph = graph

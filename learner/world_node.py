@@ -57,7 +57,7 @@ class BatchSpec:
 class WorldNode(BusNode):
     def __init__(self, agents: int, classes: int, wcfg: WorldConfig, swarm: SwarmConfig, communicate: bool = True,
                  seed: int = 0, serve_hub: bool = False):
-        super().__init__(swarm.run, swarm.bus(serve_hub), "world", 0)
+        super().__init__(swarm.run, swarm.bus(agents, serve_hub), "world", 0)
         self.n = agents
         self.classes = classes
         self.wcfg = wcfg

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 
 from agents.swarm_config import ConfigError, SwarmConfig
-from bus.session import DEFAULT_HUB
+from bus.session import DEFAULT_HUB, MODES
 
 
 def add_commands(sub) -> None:
@@ -16,6 +16,8 @@ def add_commands(sub) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address the page listens on (default: 127.0.0.1)")
     p.add_argument("--tls", default="", help="secure mode: a folder made by `maic keys` (the observer's certificate)")
     p.add_argument("--zenoh-config", default="", help="a Zenoh JSON5 config file used as it is (instead of --hub)")
+    p.add_argument("--zenoh-mode", default="peer", choices=MODES,
+                   help="peer (the default) or client: the swarm's hub is a router (`maic swarm` of many agents)")
     p.add_argument("--every", type=float, default=2.0, help="seconds between two episode batches shown (default: 2)")
     p.add_argument("--parent-pid", type=int, default=0, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_watch)
@@ -28,7 +30,8 @@ def check(args: argparse.Namespace) -> SwarmConfig:
         raise ConfigError(f"--port {args.port}: a TCP port, 0..65535 (0 = a free one)")
     if not args.every > 0:
         raise ConfigError(f"--every {args.every}: must be above 0")
-    return SwarmConfig(run=args.run, hub=args.hub, tls=args.tls, zenoh_config=args.zenoh_config).check_bus()
+    return SwarmConfig(run=args.run, hub=args.hub, tls=args.tls, zenoh_config=args.zenoh_config,
+                       zenoh_mode=args.zenoh_mode).check_bus()
 
 
 def cmd_watch(args: argparse.Namespace) -> int:

@@ -29,7 +29,7 @@ def observer_bus(cfg: SwarmConfig) -> BusConfig:
     --tls secure mode's observer identity (a client of the router hub, which lets it receive everything of
     the run and put nothing)."""
     if not cfg.tls:
-        return BusConfig(hub=cfg.hub, zenoh_config=cfg.zenoh_config)
+        return BusConfig(hub=cfg.hub, zenoh_config=cfg.zenoh_config, mode=cfg.mode_for(0))
     try:
         tls_files(cfg.tls, "observer")
     except BusError as exc:
