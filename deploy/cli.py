@@ -21,6 +21,7 @@ from agents.swarm_config import ConfigError
 from bus.session import BusError
 from bus.wire import POLICIES
 from deploy import experiment_cli, keys, swarm_cli
+from deploy.capacity import CapacityError
 from deploy.flags import Parser, add_config_flags, check_eval_flags, config_from_args, eval_flags, write_predictions
 from deploy.watch import cli as watch_cli
 from learner.checkpoint import CheckpointError
@@ -29,7 +30,7 @@ from learner.tensorboard import TensorBoardMissing
 from learner.world_node import WorldError
 
 __version__ = "0.1.0"  # the fallback of --version without installed metadata; pyproject.toml's version
-USER_ERRORS = (DataError, GraphError, CheckpointError, ValueError, FileNotFoundError, FileExistsError, BusError, WorldError,
+USER_ERRORS = (DataError, GraphError, CheckpointError, CapacityError, ValueError, FileNotFoundError, FileExistsError, BusError, WorldError,
                TensorBoardMissing, keys.KeysMissing)
 HINTS = {  # the fix, where the exception's own message names only the cause
     WorldError: "check that every process runs with the same --run and --hub, or raise --join-timeout",

@@ -31,6 +31,8 @@ from deploy.lifecycle import Shutdown, install
 from agents.swarm_config import SwarmConfig
 from bus.node import BusNode
 from bus.session import close_session, free_port, open_session
+from deploy import capacity
+from deploy.capacity import oom_hint
 from deploy.forkserver import Forked
 from deploy.plan import FILE as PLAN_FILE
 from deploy.plan import SwarmPlan
@@ -111,7 +113,7 @@ def supervise(children: list[Child], swarm: SwarmConfig) -> int:
                                 swarm.restarts)
                     child.start(restart=True)
                     continue
-                return fail(children, f"{child.name} died ({describe_exit(rc)})")
+                return fail(children, f"{child.name} died ({describe_exit(rc)}){oom_hint(rc)}")
             time.sleep(0.05)
     except (Shutdown, KeyboardInterrupt):
         log.warning("interrupted: shutting the swarm down")
@@ -185,6 +187,7 @@ def watcher(swarm: SwarmConfig, port: int, mode: str = "peer") -> Child:
 
 def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -> int:
     swarm = plan.swarm
+    capacity.check(plan.train.agents, swarm.start, swarm.mode_for(plan.train.agents))  # before anything starts
     session, node = None, None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"

@@ -1,0 +1,67 @@
+"""What a swarm of N processes needs of this machine, checked before anything starts.
+
+A swarm too large for the machine must be one clear line naming the limit, never a start that the
+kernel's OOM killer ends halfway (64 exec'd agents did exactly that at 18.4 GB of PSS on 24 GB):
+  memory        about BASE_MB for the supervisor, the fork server, the world and the learner, plus
+                PER_AGENT_MB per agent (forked: its private pages and its share of the server's; exec'd:
+                a whole interpreter with torch), against MemAvailable of /proc/meminfo;
+  descriptors   a peer of the mesh holds a socket per other process (client mode: one), so the soft
+                RLIMIT_NOFILE must cover them; it is raised to the hard limit when that is enough.
+The per-agent figures are measured by benchmarks/swarm_scale.py (docs/SWARM.md, "At scale") and
+rounded up; a start that still runs out is named by `oom_hint` in the supervisor's error.
+"""
+from __future__ import annotations
+
+import resource
+from pathlib import Path
+
+BASE_MB = 1200  # supervisor (hub), fork server, world (the dataset), learner
+PER_AGENT_MB = {"fork": 70, "exec": 420}
+FDS_PER_LINK, FDS_SPARE = 2, 256
+
+
+class CapacityError(ValueError):
+    """The machine cannot hold the swarm asked for; the message names the limit and a way out."""
+
+
+def available_mb() -> float | None:
+    """MemAvailable in MB, None where /proc/meminfo does not say."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def needed_mb(agents: int, start: str) -> float:
+    return BASE_MB + agents * PER_AGENT_MB[start]
+
+
+def check(agents: int, start: str, mode: str) -> None:
+    """CapacityError when `agents` processes started by `start` in Zenoh `mode` cannot fit here."""
+    have = available_mb()
+    need = needed_mb(agents, start)
+    if have is not None and need > have:
+        hint = "; forked agents need far less: --start fork" if start == "exec" else ""
+        raise CapacityError(f"{agents} agents need about {need / 1024:.1f} GB of memory ({PER_AGENT_MB[start]} MB per "
+                            f"{start}ed agent + {BASE_MB} MB), and this machine has {have / 1024:.1f} GB available: "
+                            f"run fewer agents{hint}")
+    links = agents + 3 if mode == "peer" else 1
+    want = links * FDS_PER_LINK + FDS_SPARE
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < want:
+        if hard == resource.RLIM_INFINITY or hard >= want:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (want if hard == resource.RLIM_INFINITY else hard, hard))
+        else:
+            raise CapacityError(f"{agents} agents on a mesh of peers need about {want} open files per process and the "
+                                f"limit is {hard} (ulimit -n): use --zenoh-mode client, or raise the limit")
+
+
+def oom_hint(rc: int) -> str:
+    """A note for a child killed by SIGKILL that nobody sent: the OOM killer, when memory is short."""
+    have = available_mb()
+    if rc == -9 and have is not None and have < 1024:
+        return f" (out of memory? {have:.0f} MB available now)"
+    return ""
