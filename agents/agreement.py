@@ -29,11 +29,14 @@ from typing import Any, Callable, Hashable, Protocol, Sequence
 import torch
 
 from agents.consensus import RatioConsensusNode
+from agents.exact_consensus import FIELDS as EXACT_FIELDS
+from agents.exact_consensus import ExactConsensusNode
 from bus import keys, wire
 
 LINGER = 20  # republishes of a stopped node's final payload at most (each one a fresh draw on a lossy link)
 FIELDS = ("round", "sigma_y", "sigma_z", "max", "min", "complete", "done", "converged", "spread")
-KINDS = ("cons", "done", "seen-done")  # this module's mailbox keys: (kind, batch, sender[, round])
+KINDS = ("cons", "done", "seen-done", "records")  # this module's mailbox keys: (kind, batch, sender[, round])
+WIRE_KINDS = ("consensus", "records")  # a consensus key carries ratio consensus's payloads or exact consensus's
 
 
 class BatchError(Exception):
@@ -95,7 +98,8 @@ class Agreement:
         self.port = port
         self.ins, self.outs, self.out_degree, self.n, self.window = list(ins), list(outs), out_degree, n, window
         self.robust, self.step_timeout = robust, step_timeout
-        self.lossy = robust and msg_wait > 0
+        self.lossy = robust and msg_wait > 0  # ratio consensus over lossy links: the running sums, lingering
+        self.lossy_links = msg_wait > 0  # exact consensus over lossy links: every payload carries all records held
         self.wait_s = round_wait or msg_wait
         self.max_rounds = max_rounds  # the running batch's round cap (its `episodes` payload says)
         self.round_at: tuple[int, int] | None = None  # (batch, round) of the round being run
@@ -123,6 +127,8 @@ class Agreement:
 
     def on_payload(self, msg: dict) -> None:
         """Check a consensus payload whole and file it; WireError (dropped and counted) if it does not fit."""
+        if msg["kind"] == "records":
+            return self._on_records(msg)
         if not 0 <= msg["round"] <= self.max_rounds + 1:
             raise wire.WireError(f"round {msg['round']} out of range")
         what = f"consensus payload of agent {msg['sender']}"
@@ -147,12 +153,35 @@ class Agreement:
             if self.port.file(("cons", b, j, msg["round"]), msg):
                 raise wire.WireError(f"{what}: more than 16 candidates for batch {b} round {msg['round']}")
 
+    def _on_records(self, msg: dict) -> None:
+        """An exact-consensus payload (agents/exact_consensus.py checks its records against what is held)."""
+        b, j, k, q = msg["batch"], msg["sender"], msg["round"], msg["q"]
+        what = f"records payload of agent {j}"
+        if not 0 <= k <= self.max_rounds + LINGER + 1:
+            raise wire.WireError(f"{what}: round {k} out of range")
+        if q.shape[0] != msg["agents"].shape[0] or not bool(torch.isfinite(q).all()):
+            raise wire.WireError(f"{what}: {q.shape[0]} records for {msg['agents'].shape[0]} ids, or non-finite scores")
+        if q.shape[0]:
+            self.port.check(b, q[0], "classes", what)
+        if b == self.agreed and msg["done"]:
+            return  # a neighbour's final payload, after this node already held everything: nothing to do
+        if b <= self.agreed:
+            raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
+        if j not in self.ins:
+            return  # an out-neighbour's (heard on lossy links for ratio consensus's lingering): not for exact
+        self.port.mark_heard(j)
+        if self.port.file(("records", b, j, k), msg):
+            raise wire.WireError(f"{what}: more than 16 candidates for batch {b} round {k}")
+
     # ------------------------------------------------------------------------------ a batch
 
     def agree(self, b: int, q: torch.Tensor, tol: float, max_rounds: int,
-              record: list[torch.Tensor] | None = None, rows: int = 0) -> Consensus:
-        """Ratio consensus on q (G, M) with the in-neighbours (module docstring: the waits). `record`
-        gets the ratio estimate y/z of the first `rows` episodes each round (the traced ones, for maic watch)."""
+              record: list[torch.Tensor] | None = None, rows: int = 0, method: str = "ratio") -> Consensus:
+        """Consensus on q (G, M) with the in-neighbours by `method` (exact or ratio; module docstring: the
+        waits). `record` gets the estimate of q̄ of the first `rows` episodes each round (the traced ones,
+        for maic watch)."""
+        if method == "exact":
+            return self._agree_exact(b, q, max_rounds, record, rows)
         node = RatioConsensusNode(self.port.i, q.double(), self.out_degree, self.ins, tol=tol, window=self.window,
                                   max_rounds=max_rounds, robust=self.robust, n=self.n)
         shape = tuple(q.shape)
@@ -172,6 +201,48 @@ class Agreement:
         self.agreed = b
         mid = (final["max"] + final["min"]) / 2
         return Consensus(mid.argmax(dim=-1), node.value, node.rounds, node.converged, float(node.spread))
+
+    def _agree_exact(self, b: int, q: torch.Tensor, max_rounds: int, record: list[torch.Tensor] | None,
+                     rows: int) -> Consensus:
+        """Exact consensus: relay the records newly heard (lossy links: all held, lingering on the done
+        mask) until every agent's q is held, then average them as the evaluator does."""
+        port = self.port
+        node = ExactConsensusNode(port.i, q.float(), self.ins, self.n, rounds_needed=self.window, cumulative=self.lossy_links,
+                                  out_neighbours=self.outs, max_rounds=max_rounds)
+        for j in self.ins:
+            port.mark_heard(j)
+
+        def ready(items):
+            for key in [k for k in items if k[0] == "records" and k[1] == b]:
+                for p in items.pop(key):
+                    try:
+                        node.receive(key[2], {f: p[f] for f in EXACT_FIELDS})
+                    except ValueError as exc:  # conflicting bits, ids or shapes: a counted drop
+                        port.drops.drop("consensus", f"agent {key[2]} batch {b}: {exc}")
+            return True if not node.missing() else None
+
+        def key(j: int) -> str:
+            return keys.agent_consensus(port.run, j)
+
+        while True:
+            p = node.outgoing()
+            if record is not None:
+                record.append(node.value[:rows].float())
+            port.publish("records", batch=b, **{f: p[f] for f in EXACT_FIELDS})
+            if node.finished:
+                break
+            self.round_at = (b, node.rounds)
+            if not self.lossy_links:
+                port.wait_in_batch(b, ready, self.step_timeout, lambda: (
+                    f"agent {port.i}: batch {b} consensus round {node.rounds}: nothing from agent "
+                    f"{', '.join(map(str, node.missing()))} within {self.step_timeout:g} s (key {key(node.missing()[0])})"))
+            elif port.wait_lossy(b, ready, self.wait_s, node.missing, lambda dead: (
+                    f"agent {port.i}: batch {b} consensus round {node.rounds}: nothing at all from agent "
+                    f"{', '.join(map(str, dead))} for {self.step_timeout:g} s (key {key(dead[0])})")) is None:
+                self.lost += len(node.missing())
+            node.advance()
+        self.agreed = b
+        return Consensus(node.classes, node.value, node.rounds, node.converged, node.spread)
 
     def _publish(self, b: int, p: dict) -> None:
         self.port.publish("consensus", batch=b, **{f: p[f] for f in FIELDS})

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from agents.agreement import Agreement, BatchError, Consensus
+from agents.agreement import WIRE_KINDS, Agreement, BatchError, Consensus
 from agents.config import ModelConfig
 from agents.consensus import smallest_window
 from agents.episode import run_episodes
@@ -61,7 +61,6 @@ class AgentNode(BusNode):
         self.out_degree = graph.out_degree(index)
         self.mix = graph.local_mix(index)
         self.window = smallest_window(graph)
-        self.lossy = swarm.robust and swarm.msg_wait > 0
         self.agreement = Agreement(self, self.ins, graph.out_neighbours(index), self.out_degree, self.n, self.window,
                                    swarm.robust, swarm.step_timeout, swarm.msg_wait, swarm.round_wait, swarm.max_rounds)
         self.net: AgentNet | None = None
@@ -84,8 +83,9 @@ class AgentNode(BusNode):
         subs = [Sub(keys.episodes(run), "episodes", self._on_episodes), Sub(keys.control(run), "control", self._on_control),
                 Sub(keys.weights(run), "weights", self._on_weights)]
         subs += [Sub(keys.agent_msg(run, j), "msg", self._on_msg, j) for j in self.ins]
-        subs += [Sub(keys.agent_consensus(run, j), "consensus", self.agreement.on_payload, j) for j in self.agreement.listens_to()]
+        subs += [Sub(keys.agent_consensus(run, j), WIRE_KINDS, self.agreement.on_payload, j) for j in self.agreement.listens_to()]
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
+                   "records": Pub(keys.agent_consensus(run, i), express=True),
                    "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i)),
                    "trace": Pub(keys.agent_trace(run, i), drop=True), "rounds": Pub(keys.agent_rounds(run, i), drop=True)}, subs, session=session)
 
@@ -251,7 +251,7 @@ class AgentNode(BusNode):
             t1 = time.perf_counter()
             traced = traced_rows(rows, self.swarm.trace if watched else 0)
             ratios: list[torch.Tensor] | None = [] if len(traced) else None
-            cons = self.agreement.agree(b, traj.q, ep["tol"], ep["max_rounds"], ratios, len(traced))
+            cons = self.agreement.agree(b, traj.q, ep["tol"], ep["max_rounds"], ratios, len(traced), ep["consensus"])
             t2 = time.perf_counter()
             if len(traced):  # maic watch draws the consensus of the traced episodes from this
                 self.publish("rounds", batch=b, rows=traced, ratio=torch.stack(ratios) if ratios else

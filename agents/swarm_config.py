@@ -15,7 +15,7 @@ from agents.config import DictConfig
 from bus import faults, keys
 from bus.faults import FaultSpec
 from bus.session import DEFAULT_HUB, MODES, BusConfig
-from bus.wire import POLICIES
+from bus.wire import CONSENSUS, POLICIES
 
 STAR_FROM = 32  # agents from which `--zenoh-mode auto` is a star of clients (measured: docs/SWARM.md, "At scale")
 GROUPS = {  # --help section titles, in order
@@ -64,7 +64,11 @@ class SwarmConfig(DictConfig):
     zenoh_config: str = _f("", "Zenoh JSON5 config file used as it is (default $ZENOH_CONFIG, else loopback)", "swarm")
     episodes: int = _f(64, "test images per episode batch in evaluation (one message per step carries them all)", "swarm", min=1)
     policy: str = _f("greedy", "evaluation policy", "swarm", choices=POLICIES)
-    tol: float = _f(1e-6, "consensus tolerance on the max-min spread of the agents' ratios", "swarm", above=0)
+    consensus: str = _f("exact", "how the agents agree on the class scores: exact (every node relays the (agent, q) records "
+                                 "it newly heard until it holds all N, then averages them: at most diameter + 1 rounds, the "
+                                 "evaluator's bits) or ratio (the paper's ratio consensus to --tol); docs/CONSENSUS.md", "swarm",
+                        choices=CONSENSUS)
+    tol: float = _f(1e-6, "ratio consensus: tolerance on the max-min spread of the agents' ratios", "swarm", above=0)
     max_rounds: int = _f(10_000, "consensus round cap", "swarm", min=1)
     step_timeout: float = _f(10.0, "seconds an agent waits for an in-neighbour's message or consensus round", "faults", above=0)
     batch_timeout: float = _f(60.0, "seconds the world waits for every agent's result of a batch", "faults", above=0)
@@ -113,9 +117,9 @@ class SwarmConfig(DictConfig):
             raise ConfigError(f"--msg-wait {self.msg_wait:g}: must be below --step-timeout {self.step_timeout:g}")
         if self.round_wait >= self.step_timeout:
             raise ConfigError(f"--round-wait {self.round_wait:g}: must be below --step-timeout {self.step_timeout:g}")
-        if spec.drop > 0 and not (self.robust and self.msg_wait > 0):
-            raise ConfigError(f"--faults {self.faults}: dropping payloads needs --robust consensus and a --msg-wait "
-                              "(plain consensus waits for every payload)")
+        if spec.drop > 0 and not ((self.robust or self.consensus == "exact") and self.msg_wait > 0):
+            raise ConfigError(f"--faults {self.faults}: dropping payloads needs a --msg-wait (and, with --consensus ratio, "
+                              "--robust): plain consensus waits for every payload")
         return self
 
     def check_bus(self) -> "SwarmConfig":

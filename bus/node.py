@@ -47,7 +47,7 @@ class Sub:
     `sender` is the agent id the key names, or a function of the key that finds it."""
 
     key: str
-    kind: str
+    kind: str | tuple[str, ...]  # several kinds may share a key (a consensus key carries `consensus` or `records`)
     handler: Callable[[dict], None]
     sender: int | Callable[[str], int | None] = 0
 
@@ -90,7 +90,8 @@ class BusNode:
         """The handler of `sub` behind the injected faults of its link (sender → this node), if any."""
         if self.injector is None or callable(sub.sender):
             return sub.handler
-        return self.injector.wrap(sub.kind, sub.sender, sub.handler, self.drops)
+        kind = sub.kind if isinstance(sub.kind, str) else sub.kind[0]  # a link's faults are its key's
+        return self.injector.wrap(kind, sub.sender, sub.handler, self.drops)
 
     def close(self) -> None:
         if self.injector is not None:

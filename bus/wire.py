@@ -40,6 +40,7 @@ DTYPES = {
 _TORCH_NAMES = {t: name for name, (_, t) in DTYPES.items()}
 
 MODES = ("train", "eval")
+CONSENSUS = ("exact", "ratio")  # how a batch's agents agree: records relayed until all N are held, or ratio consensus
 POLICIES = ("greedy", "sample", "uniform")  # the behaviour policies a batch may name (one home: everyone imports these)
 COMMANDS = ("abort", "stop")
 HEADER = ("kind", "v", "run", "sender")
@@ -115,10 +116,10 @@ class Kind:
 
 
 KINDS: dict[str, Kind] = {
-    "episodes": Kind(2, {
+    "episodes": Kind(3, {
         "batch": int, "epoch": int, "stage": int, "mode": Choice(MODES), "policy": Choice(POLICIES),
         "version": int, "seed": int, "communicate": bool,
-        "window": int, "stride": int, "horizon": int, "tol": float, "max_rounds": int,
+        "window": int, "stride": int, "horizon": int, "consensus": Choice(CONSENSUS), "tol": float, "max_rounds": int,
         "image_ids": Tensor(I64, 1), "images": Tensor(F32, 4), "poses0": Tensor(I64, 4),
     }),
     "msg": Kind(1, {"batch": int, "step": int, "message": Tensor(F32, 2)}),
@@ -126,6 +127,10 @@ KINDS: dict[str, Kind] = {
         "batch": int, "round": int, "sigma_y": Tensor(FLOATS, 2), "sigma_z": Tensor(FLOATS, 0),
         "max": Tensor(FLOATS, 2), "min": Tensor(FLOATS, 2),
         "complete": bool, "done": bool, "converged": bool, "spread": float,
+    }),
+    "records": Kind(1, {  # exact consensus (agents/exact_consensus.py), on the same key as `consensus`
+        "batch": int, "round": int, "agents": Tensor(I64, 1), "q": Tensor(F32, 3),
+        "held": Tensor(("uint8",), 1), "done_mask": Tensor(("uint8",), 1), "done": bool, "last": bool,
     }),
     "result": Kind(1, {
         "batch": int, "version": int, "error": str, "classes": Tensor(I64, 1), "rounds": int, "converged": bool,
@@ -230,17 +235,20 @@ def encode(kind: str, run: str, sender: int, **fields: Any) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
-def decode(kind: str, raw: bytes, run: str | None = None, sender: int | None = None) -> dict[str, Any]:
-    """The validated fields of a `kind` payload (tensors as torch tensors), or WireError."""
-    schema = KINDS[kind]
+def decode(kind: str | tuple[str, ...], raw: bytes, run: str | None = None, sender: int | None = None) -> dict[str, Any]:
+    """The validated fields of a `kind` payload (tensors as torch tensors), or WireError. `kind` may name
+    several kinds that share a key (`consensus` and `records`): the payload's own kind must be one of them."""
+    kinds = (kind,) if isinstance(kind, str) else tuple(kind)
     try:
         body = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as exc:  # ExtraData, FormatError, StackError, UnicodeDecodeError, ValueError...
         raise WireError(f"not msgpack ({type(exc).__name__}: {exc})") from None
     if not isinstance(body, dict):
         raise WireError(f"not a msgpack map (got {type(body).__name__})")
-    if body.get("kind") != kind:
-        raise WireError(f"kind {body.get('kind')!r} on a {kind} key")
+    if body.get("kind") not in kinds:
+        raise WireError(f"kind {body.get('kind')!r} on a {'/'.join(kinds)} key")
+    kind = body["kind"]
+    schema = KINDS[kind]
     if body.get("v") != schema.version:
         raise WireError(f"{kind} schema version {body.get('v')!r} (this maic speaks {schema.version})")
     if run is not None and body.get("run") != run:
@@ -297,7 +305,7 @@ def _payload_bytes(sample: Any) -> bytes:
 
 
 def listener(
-    kind: str,
+    kind: str | tuple[str, ...],
     run: str,
     drops: Drops,
     handler: Callable[[dict[str, Any]], None],
@@ -308,7 +316,9 @@ def listener(
     sender: the id the payload must carry (0 for the world and the learner), or a function of the
     key (bus.keys.sender_of for per-agent keys). Exceptions from `handler` are drops too: a payload
     that passed decoding but does not fit the receiver's state must not kill the callback thread.
+    Drops are counted under the first kind named.
     """
+    counted = kind if isinstance(kind, str) else kind[0]
 
     def callback(sample: Any) -> None:
         key = str(getattr(sample, "key_expr", ""))
@@ -319,8 +329,8 @@ def listener(
             msg = decode(kind, _payload_bytes(sample), run=run, sender=expected)
             handler(msg)
         except WireError as exc:
-            drops.drop(kind, str(exc), key)
+            drops.drop(counted, str(exc), key)
         except Exception as exc:  # a handler bug or an unexpected payload: dropped, never fatal
-            drops.drop(kind, f"{type(exc).__name__}: {exc}", key)
+            drops.drop(counted, f"{type(exc).__name__}: {exc}", key)
 
     return callback

@@ -20,6 +20,7 @@ subprocess.Popen's interface it uses, so both ways of starting share one supervi
 from __future__ import annotations
 
 import contextlib
+import importlib
 import multiprocessing
 import os
 import signal
@@ -30,6 +31,7 @@ from typing import Iterator, Sequence
 # what the server imports once (its import cost and memory are then shared by every child)
 PRELOAD = ["deploy.forkserver_preload"]
 
+ENTRY = "deploy.cli:main"  # pyproject.toml's [project.scripts] maic
 _context = None
 
 
@@ -43,12 +45,13 @@ def context():
 
 
 def _child(argv: list[str]) -> None:
-    """Run in the forked child: a session of its own, default signals, then the command itself."""
+    """Run in the forked child: a session of its own, default signals, then the command itself, through
+    the `maic` script's own entry point (ENTRY, by name as an exec'd child finds it by its argv)."""
     os.setsid()
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    from deploy.cli import main
-
+    module, _, name = ENTRY.partition(":")
+    main = getattr(importlib.import_module(module), name)
     sys.argv = ["maic", *argv]
     code = main(argv)
     sys.stdout.flush()

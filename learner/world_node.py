@@ -201,7 +201,8 @@ class WorldNode(BusNode):
         self.publish(
             "episodes", batch=b, epoch=spec.epoch, stage=spec.stage, mode=spec.mode, policy=spec.policy,
             version=self.version, seed=self.seed, communicate=self.communicate, window=self.wcfg.window,
-            stride=self.wcfg.stride, horizon=self.wcfg.horizon, tol=self.swarm.tol, max_rounds=self.swarm.max_rounds,
+            stride=self.wcfg.stride, horizon=self.wcfg.horizon, consensus=self.swarm.consensus, tol=self.swarm.tol,
+            max_rounds=self.swarm.max_rounds,
             image_ids=spec.image_ids, images=spec.images, poses0=spec.poses0,
         )
 

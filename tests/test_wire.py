@@ -24,12 +24,14 @@ def fields(kind: str) -> dict:
     G = 6
     return {
         "episodes": dict(batch=3, epoch=1, stage=2, mode="train", policy="sample", version=7, seed=0, communicate=True,
-                         window=4, stride=0, horizon=7, tol=1e-6, max_rounds=100, image_ids=t(2, dtype=torch.long),
+                         window=4, stride=0, horizon=7, consensus="exact", tol=1e-6, max_rounds=100, image_ids=t(2, dtype=torch.long),
                          images=t(2, 1, 28, 28), poses0=t(2, 3, 2, 2, dtype=torch.long)),
         "msg": dict(batch=3, step=0, message=t(G, 12)),
         "consensus": dict(batch=3, round=4, sigma_y=t(G, 10, dtype=torch.float64), sigma_z=torch.tensor(1.5, dtype=torch.float64),
                           max=t(G, 10, dtype=torch.float64), min=t(G, 10, dtype=torch.float64), complete=True, done=False,
                           converged=False, spread=float("inf")),
+        "records": dict(batch=3, round=2, agents=torch.tensor([0, 5]), q=t(2, G, 10), held=torch.tensor([1, 0, 1], dtype=torch.uint8),
+                        done_mask=torch.zeros(3, dtype=torch.uint8), done=False, last=False),
         "result": dict(batch=3, version=7, error="", classes=t(G, dtype=torch.long), rounds=12, converged=True, spread=1e-7,
                        steps_seconds=0.01, exchange_seconds=0.001, consensus_seconds=0.002),
         "trajectory": dict(batch=3, version=7, policy="sample", poses=t(7, G, 2, dtype=torch.long),
@@ -62,8 +64,8 @@ def body(kind_: str, **changes) -> bytes:
 
 
 def test_every_kind_has_a_sample():
-    assert set(KINDS) == {"episodes", "msg", "consensus", "result", "trajectory", "weights", "status", "outcome", "control",
-                          "trace", "rounds"}
+    assert set(KINDS) == {"episodes", "msg", "consensus", "records", "result", "trajectory", "weights", "status", "outcome",
+                          "control", "trace", "rounds"}
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -242,3 +244,21 @@ def test_garbage_over_a_real_zenoh_session_is_dropped():
     finally:
         close_session(s)
     assert len(got) == 1 and drops.counts == {"msg": 5}
+
+
+def test_a_key_of_two_kinds_takes_either_and_nothing_else():
+    """A consensus key carries ratio consensus's `consensus` or exact consensus's `records` payloads."""
+    for kind in ("consensus", "records"):
+        assert wire.decode(("consensus", "records"), wire.encode(kind, RUN, 1, **fields(kind)), RUN, 1)["kind"] == kind
+    with pytest.raises(wire.WireError, match="kind 'msg' on a consensus/records key"):
+        wire.decode(("consensus", "records"), wire.encode("msg", RUN, 1, **fields("msg")), RUN, 1)
+    drops, got = wire.Drops("t"), []
+    listen = wire.listener(("consensus", "records"), RUN, drops, got.append, 1)
+
+    class Sample:
+        def __init__(self, raw):
+            self.payload, self.key_expr = raw, "maic/t/agent/1/consensus"
+
+    listen(Sample(wire.encode("records", RUN, 1, **fields("records"))))
+    listen(Sample(b"garbage"))
+    assert [m["kind"] for m in got] == ["records"] and drops.counts == {"consensus": 1}
