@@ -8,7 +8,7 @@ For every agent count N, graph (a directed ring, and a random strongly connected
   peak_pss_mb    the peak of the summed PSS of the swarm's process tree (supervisor, fork server,
                  world, learner, agents), read from /proc/PID/smaps_rollup every 0.5 s (PSS splits
                  shared pages among the processes that share them, so the sum is the memory used);
-  sockets        the sockets the tree holds at the peak (a mesh of peers holds ~N² of them, a star ~N);
+  sockets        the most sockets the tree held at once (a mesh of peers holds ~N² of them, a star ~N);
   hub_cpu_s      CPU seconds of the supervisor, which hosts the hub (routing, in client mode);
 and from the world's summary: episodes/s, ms per step (waiting included), consensus rounds and ms
 per batch. Beside each swarm row, the in-process evaluator (learner/evaluate.py) on the same model,
@@ -121,9 +121,8 @@ def run_swarm(model: str, n: int, graph: str, images: int, consensus: str, extra
                 proc.wait(30)
                 break
             pids = tree(proc.pid)
-            total = sum(pss_mb(p) for p in pids)
-            if total > peak:
-                peak, peak_sockets = total, sum(sockets(p) for p in pids)
+            peak = max(peak, sum(pss_mb(p) for p in pids))
+            peak_sockets = max(peak_sockets, sum(sockets(p) for p in pids))
             hub_cpu = max(hub_cpu, cpu_s(proc.pid))
             time.sleep(0.5)
         reader.join(5)

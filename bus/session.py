@@ -81,6 +81,9 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false" if star else "true")
     conf.insert_json5("scouting/delay", "0")  # peers start at once instead of scouting for 500 ms
+    # no shared-memory transport: each session's 16 MB pool counted ~16 MB of PSS per process (64 agents: 4.7 GB
+    # against 2.7 GB without it, client mode, benchmarks/swarm_scale.py) and left *.zenoh files in /dev/shm
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     listen = [cfg.hub] if cfg.serve_hub else []
     if cfg.listen and not star:  # a client dials the router; only peers listen, to mesh
         listen.append(cfg.listen)
