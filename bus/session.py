@@ -129,6 +129,7 @@ def secure_config(cfg: BusConfig) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("client"))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")  # as on the plain bus (zenoh_config)
     conf.insert_json5("connect/endpoints", json.dumps([cfg.hub]))
     _tls_link(conf, tls_files(cfg.tls, cfg.identity), "connect")
     return conf
@@ -142,6 +143,7 @@ def hub_config(cfg: BusConfig, access_control: dict, name: str = "hub") -> zenoh
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("router"))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")  # as on the plain bus (zenoh_config)
     conf.insert_json5("listen/endpoints", json.dumps([cfg.hub]))
     _tls_link(conf, tls_files(cfg.tls, name), "listen")
     conf.insert_json5("access_control", json.dumps(access_control))
