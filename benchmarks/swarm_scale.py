@@ -10,6 +10,8 @@ For every agent count N, graph (a directed ring, and a random strongly connected
                  shared pages among the processes that share them, so the sum is the memory used);
   sockets        the most sockets the tree held at once (a mesh of peers holds ~N² of them, a star ~N);
   hub_cpu_s      CPU seconds of the supervisor, which hosts the hub (routing, in client mode);
+  cpu_s          CPU seconds of the whole tree (sampled: a process's last 0.5 s may be missed), so that
+                 cpu_s / (2 cores × wall_s) tells whether a run was bound by the cores or by waiting;
 and from the world's summary: episodes/s, ms per step (waiting included), consensus rounds and ms
 per batch. Beside each swarm row, the in-process evaluator (learner/evaluate.py) on the same model,
 images, N and graph, timed in this process at one thread: episodes/s and the ratio.
@@ -115,6 +117,7 @@ def run_swarm(model: str, n: int, graph: str, images: int, consensus: str, extra
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
         peak, peak_sockets, hub_cpu = 0.0, 0, 0.0
+        cpu: dict[int, float] = {}  # the last CPU seconds seen of every process of the tree
         while proc.poll() is None:
             if time.monotonic() - t0 > timeout:
                 proc.terminate()
@@ -124,13 +127,15 @@ def run_swarm(model: str, n: int, graph: str, images: int, consensus: str, extra
             peak = max(peak, sum(pss_mb(p) for p in pids))
             peak_sockets = max(peak_sockets, sum(sockets(p) for p in pids))
             hub_cpu = max(hub_cpu, cpu_s(proc.pid))
+            cpu.update({p: max(cpu.get(p, 0.0), cpu_s(p)) for p in pids})
             time.sleep(0.5)
         reader.join(5)
         wall = time.monotonic() - t0
         ups = [t for t, line in lines if re.search(r"agent \d+ of \d+ up", line)]
         row = {"agents": n, "graph": graph, "consensus": consensus, "images": images, "rc": proc.returncode,
                "wall_s": wall, "ready_s": max(ups) if len(ups) == n else None, "agents_up": len(ups),
-               "peak_pss_mb": peak, "sockets": peak_sockets, "hub_cpu_s": hub_cpu, "extra": extra}
+               "peak_pss_mb": peak, "sockets": peak_sockets, "hub_cpu_s": hub_cpu, "cpu_s": sum(cpu.values()),
+               "extra": extra}
         if proc.returncode == 0 and summary.is_file():
             fig = json.loads(summary.read_text())
             row.update({k: fig.get(k) for k in ("accuracy", "episodes_per_s", "median_episodes_per_s", "step_ms",

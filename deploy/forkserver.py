@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import logging
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import signal
 import subprocess
@@ -31,8 +33,11 @@ from typing import Iterator, Sequence
 # what the server imports once (its import cost and memory are then shared by every child)
 PRELOAD = ["deploy.forkserver_preload"]
 
+log = logging.getLogger("maic.swarm")
+
 ENTRY = "deploy.cli:main"  # pyproject.toml's [project.scripts] maic
 _context = None
+_announced = False
 
 
 def context():
@@ -42,6 +47,22 @@ def context():
         _context = multiprocessing.get_context("forkserver")
         _context.set_forkserver_preload(PRELOAD)
     return _context
+
+
+def start_early() -> None:
+    """Start the server now (it preloads while the supervisor opens the hub and writes the plan)."""
+    context()
+    multiprocessing.forkserver.ensure_running()
+    _announce()
+
+
+def _announce() -> None:
+    """Log the server's pid once, in the children's words, so that whoever collects pids sees it too."""
+    global _announced
+    server = getattr(multiprocessing.forkserver._forkserver, "_forkserver_pid", None)
+    if server and not _announced:
+        _announced = True
+        log.info("started fork server (pid %d)", server)
 
 
 def _child(argv: list[str]) -> None:
@@ -81,6 +102,7 @@ class Forked:
         self._proc = context().Process(target=_child, args=(list(argv),), daemon=False)
         with _no_main():
             self._proc.start()
+        _announce()
         self.pid = self._proc.pid
         self.returncode: int | None = None
 

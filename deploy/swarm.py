@@ -33,7 +33,7 @@ from bus.node import BusNode
 from bus.session import close_session, free_port, open_session
 from deploy import capacity
 from deploy.capacity import oom_hint
-from deploy.forkserver import Forked
+from deploy.forkserver import Forked, start_early
 from deploy.plan import FILE as PLAN_FILE
 from deploy.plan import SwarmPlan
 
@@ -188,6 +188,8 @@ def watcher(swarm: SwarmConfig, port: int, mode: str = "peer") -> Child:
 def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -> int:
     swarm = plan.swarm
     capacity.check(plan.train.agents, swarm.start, swarm.mode_for(plan.train.agents))  # before anything starts
+    if swarm.start == "fork":
+        start_early()
     session, node = None, None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"
