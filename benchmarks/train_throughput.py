@@ -33,7 +33,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from agents import world
 from deploy.cli import add_config_flags, config_from_args
 from learner.loss import generalized_pg_loss, reward
-from learner.rollout import rollout
+from learner.rollout import rollout, uniform_actions
 from learner.config import TrainConfig
 from learner.distributed import SINGLE, Group, from_environment, launch
 from learner.train import make_optimizer, prepare
@@ -111,10 +111,15 @@ def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random"):
     images, labels = fake.images.to(cfg.device), fake.labels.to(cfg.device)
     moves = torch.Generator(device=cfg.device).manual_seed(1)  # the actions, drawn on the model's device as in training
 
+    T = wcfg.horizon
+
     def update() -> None:
         idx = torch.randint(0, len(fake), (B,), generator=gen)[mine].to(cfg.device)
         p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)[mine].to(cfg.device)
-        out = rollout(net, images[idx], p0, run.mix, wcfg, policy, generator=moves, compile=cfg.compile)
+        # the batch's draws as learner/train.py makes them: the walk's moves, or the uniforms whose CDF inversion samples π
+        acts = uniform_actions(T, B, R, N, net.cfg.actions, moves, cfg.device)[:, mine] if policy == "uniform" else None
+        noise = torch.rand((T - 1, B, R, N), generator=moves, device=cfg.device)[:, mine] if policy == "sample" else None
+        out = rollout(net, images[idx], p0, run.mix, wcfg, policy, actions=acts, noise=noise, compile=cfg.compile)
         loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels[idx], cfg.reward), cfg.baseline)
         opt.zero_grad(set_to_none=True)
         (loss * (len(idx) / B)).backward()
@@ -129,15 +134,16 @@ def plain_update(cfg, stage: int, images: str = "random"):
     import plain_reference as plain
 
     gen = torch.Generator().manual_seed(0)
-    net, opt = plain.make(cfg.window, stage, hidden=cfg.hidden, message=cfg.message, conv1=cfg.conv1, conv2=cfg.conv2)
+    net, opt = plain.make(cfg.window, stage, cfg.lr, cfg.policy_trains, hidden=cfg.hidden, message=cfg.message,
+                          conv1=cfg.conv1, conv2=cfg.conv2)
     batch = image_set(images, cfg.batch_size, gen, cfg)
     images, labels = batch.images, batch.labels
-    mix = torch.full((cfg.agents, cfg.agents), 1.0 / cfg.agents)
+    mix = cfg.load_graph().mix_matrix()  # the run's graph, as maic's update uses
     wcfg = cfg.world_config()
     B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
     return lambda: plain.update(net, opt, images, labels,
                                 world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2),
-                                mix, cfg.horizon, cfg.window, stage, gen)
+                                mix, cfg.horizon, cfg.window, stage, gen, cfg.reward, cfg.baseline)
 
 
 def flops_of(update) -> int:

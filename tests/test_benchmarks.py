@@ -56,3 +56,83 @@ def test_benchmark_images_are_mnist_or_random(mnist_dir):
     assert rand.images.shape == (16, 1, 28, 28) and not (rand.images == 0).any()
     with pytest.raises(ValueError, match="--images"):
         image_set("cifar", 4, torch.Generator())
+
+
+def _plain_twin(stage: int, policy_trains: str, window: int = 4, **sizes: int):
+    """A plain_reference network and a maic AgentNet with the same weights, the same modules training."""
+    import torch
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import plain_reference as plain
+    from agents.config import ModelConfig
+    from agents.net import AgentNet
+    from learner.config import TrainConfig
+    from learner.train import make_optimizer
+
+    torch.manual_seed(0)
+    ref, _ = plain.make(window, stage, policy_trains=policy_trains, **sizes)
+    net = AgentNet(ModelConfig(window=window, channels=1, image_height=28, image_width=28, **sizes))
+    cells = ("belief", "decision")
+    state = {k: v for k, v in ref.state_dict().items() if k.split(".")[0] not in cells}
+    assert net.load_state_dict(state, strict=False).unexpected_keys == []
+    for name in cells:
+        getattr(net, name).load_lstm_cell(getattr(ref, name))
+    make_optimizer(net, stage, TrainConfig(policy_trains=policy_trains))  # sets maic's requires_grad as training does
+    return plain, ref, net
+
+
+def _gated_grads(cell):
+    """An nn.LSTMCell's gradients in agents/net.GatedCell's layout (gate order i, f, o, g; [b, λ] | [d̄, h])."""
+    import torch
+
+    n = cell.hidden_size
+    order = torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])
+    w = cell.weight_ih.grad[order]
+    return {"percept_weight": torch.cat([w[:, :n], w[:, 2 * n:]], dim=1),
+            "recurrent_weight": torch.cat([w[:, n:2 * n], cell.weight_hh.grad[order]], dim=1),
+            "bias": cell.bias_ih.grad[order]}
+
+
+@pytest.mark.parametrize("stage,policy_trains,reward_kind,baseline,layout", [
+    (1, "decision", "l2", False, "inner"), (1, "decision", "ce", True, "random"),
+    (2, "decision", "l2", False, "inner"), (2, "decision", "ce", True, "random"),
+    (2, "all", "l2", False, "inner"), (2, "all", "l2-softmax", True, "corners")])
+def test_plain_reference_computes_maics_loss_and_gradients(stage, policy_trains, reward_kind, baseline, layout):
+    """The yardstick is the same update: same weights and draws give maic's loss and gradients."""
+    import torch
+
+    from agents import world
+    from agents.config import WorldConfig
+    from agents.graph import load_graph
+    from learner.loss import generalized_pg_loss, reward
+    from learner.rollout import rollout
+
+    sizes = dict(hidden=16, message=5, conv1=4, conv2=6)
+    plain, ref, net = _plain_twin(stage, policy_trains, **sizes)
+    g = torch.Generator().manual_seed(3)
+    B, R, N, T, f = 3, 4, 3, 5, 4
+    images, labels = torch.rand(B, 1, 28, 28, generator=g), torch.randint(0, 10, (B,), generator=g)
+    pose0 = world.initial_poses(layout, B * R, N, 28, 28, f, g).view(B, R, N, 2)
+    mix = load_graph("directed-ring", N).mix_matrix()
+    drawn = plain.draws(stage, T, B * R * N, g)
+    draw = dict(actions=drawn.view(T - 1, B, R, N)) if stage == 1 else dict(noise=drawn.view(T - 1, B, R, N))
+    out = rollout(net, images, pose0, mix, WorldConfig(window=f, horizon=T, layout=layout),
+                  "uniform" if stage == 1 else "sample", **draw)
+    want = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, reward_kind), baseline)
+    got = plain.loss_of(ref, images, labels, pose0, mix, T, f, stage, drawn, reward_kind, baseline)
+    assert torch.allclose(got, want, atol=1e-6, rtol=1e-5)
+    want.backward()
+    got.backward()
+    trained = plain.trained_modules(stage, policy_trains)
+    compared = 0
+    for name in trained:
+        mine, theirs = getattr(net, name), getattr(ref, name)
+        ours = _gated_grads(theirs) if name in ("belief", "decision") else dict(theirs.named_parameters())
+        for key, p in mine.named_parameters():
+            other = ours[key] if name in ("belief", "decision") else ours[key].grad
+            assert torch.allclose(p.grad, other, atol=1e-5, rtol=1e-4), (name, key)
+            compared += 1
+    assert compared == sum(1 for name in trained for _ in getattr(net, name).parameters())
+    assert all(p.grad is None for p in ref.parameters() if not p.requires_grad)
+    if stage == 2:  # the policy-gradient term moved something: the check above is not vacuous
+        assert ref.policy[-1].weight.grad.abs().sum() > 0
