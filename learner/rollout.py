@@ -21,6 +21,7 @@ from agents import step as agent_step
 from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
+from learner import sampled
 
 POLICIES = ("uniform", "sample", "greedy", "replay")
 
@@ -219,13 +220,16 @@ def rollout(
     record_messages: bool = False,
     noise: torch.Tensor | None = None,
     compile: bool = False,
+    fast: bool = True,
 ) -> Rollout:
     """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N).
 
     `actions` are the recorded moves (replay) or, for "uniform", moves drawn beforehand (else drawn
     here); `noise` (T−1, B, R, N) uniforms make "sample" invert π's CDF (agents/step.choose).
     `compile` (--compile) runs the T steps of the known-pose policies (uniform, replay) through
-    torch.compile: the same operations, fused (tests/test_compile.py checks it against eager)."""
+    torch.compile: the same operations, fused (tests/test_compile.py checks it against eager). The paper's
+    stage 2 (sampled moves, only the decision modules training) runs in learner/sampled.py's two passes;
+    `fast=False` keeps it on the per-step autograd path, which tests/test_sampled.py compares it with."""
     # long because: the checks, the known poses' perception and both ways into _time_loop (known moves, or
     # moves drawn step by step) read best side by side: they must give the same episodes (tests/test_step.py)
     if policy not in POLICIES:
@@ -239,6 +243,9 @@ def rollout(
     pose = poses0.reshape(rows, 2)
 
     trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
+    if fast and sampled.applies(net, policy, trains, record_messages):
+        q, log_prob, taken_moves, seen_poses = sampled.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
+        return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
     # step 0 of rollouts that start alike is computed once per image

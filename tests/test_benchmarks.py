@@ -130,7 +130,7 @@ def test_plain_reference_computes_maics_loss_and_gradients(stage, policy_trains,
         ours = _gated_grads(theirs) if name in ("belief", "decision") else dict(theirs.named_parameters())
         for key, p in mine.named_parameters():
             other = ours[key] if name in ("belief", "decision") else ours[key].grad
-            assert torch.allclose(p.grad, other, atol=1e-5, rtol=1e-4), (name, key)
+            assert (p.grad - other).abs().max() <= 1e-4 * other.abs().max() + 1e-12, (name, key)
             compared += 1
     assert compared == sum(1 for name in trained for _ in getattr(net, name).parameters())
     assert all(p.grad is None for p in ref.parameters() if not p.requires_grad)

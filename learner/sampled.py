@@ -1,0 +1,186 @@
+"""The paper's stage 2 (the decision LSTM and the policy train, moves sampled from π) in two passes.
+
+Only the decision chain can carry a gradient there, and the policy's sampled moves make the
+episode run step by step. So:
+
+  pass A  the episode under torch.no_grad(): every step's perception, both cells (their gate
+          arithmetic fused: one sigmoid over all four gates, tanh as 2σ(2x) − 1), the policy and
+          the draws; it records what the decision cell's backward needs (its inputs [b, λ] and d̄,
+          its gates, cell states and outputs);
+  pass B  the decision chain as one autograd node (_DecisionChain: its forward is pass A's record,
+          its backward a hand-written backpropagation through time whose weight gradients are one
+          matmul each over all steps), and the policy on all T−1 steps' rows in one batch.
+
+No graph is recorded step by step, and nothing that cannot train is differentiated. The result
+is rollout(policy="sample")'s: the same episodes, log p and q, and the same gradients
+(tests/test_sampled.py checks them against the per-step autograd path).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from agents import step as agent_step
+from agents import world
+from agents.config import WorldConfig
+from agents.net import AgentNet, GatedCell
+
+def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> bool:
+    """Whether rollout() takes this path: sampled moves, a gradient wanted, and only the decision modules train."""
+    return (policy == "sample" and torch.is_grad_enabled() and not trains and not record_messages
+            and any(p.requires_grad for p in net.parameters_of(("decision", "policy"))))
+
+
+def fused_cell(cell: GatedCell, pre: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+    """GatedCell.forward without autograd, its gate arithmetic fused: (h', c', gates, tanh c').
+
+    One sigmoid covers the four gates, g's pre-activation doubled first so that tanh(x) = 2σ(2x) − 1
+    (doubling is exact; eager tanh costs 2-3x a sigmoid here); gates holds (i, f, o, g) activated."""
+    n = h.shape[1]
+    gates = torch.addmm(pre, torch.cat([dbar, h], dim=1), cell.recurrent_weight.t())
+    gates[:, 3 * n:].mul_(2)
+    gates.sigmoid_()
+    g = gates[:, 3 * n:].mul_(2).sub_(1)
+    c = torch.addcmul(gates[:, n:2 * n] * c, gates[:, :n], g)
+    tc = torch.sigmoid(c * 2).mul_(2).sub_(1)
+    return gates[:, 2 * n:3 * n] * tc, c, gates, tc
+
+
+class _DecisionChain(torch.autograd.Function):
+    """The decision LSTM's outputs hd (T', rows, n) over inputs known after pass A, as one node.
+
+    forward returns pass A's recorded hd; backward runs BPTT through the recorded gates (i, f, o, g)
+    and cell states, then each weight's gradient is one matmul over all T' steps."""
+
+    @staticmethod
+    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, dbar, gates, c, tc, hd):
+        ctx.save_for_backward(recurrent_weight, b_lam, dbar, gates, c, tc, hd)
+        return hd.clone()
+
+    @staticmethod
+    def backward(ctx, d_hd):
+        recurrent_weight, b_lam, dbar, gates, c, tc, hd = ctx.saved_tensors
+        steps, rows, n = hd.shape
+        w_h = recurrent_weight[:, n:]  # acts on the previous hd
+        i, f, o, g = (gates[..., k * n:(k + 1) * n] for k in range(4))
+        # d gates(t) = [dc·g, dc·c(t−1), dh·tanh c, dc·i] ⊙ (σ' of i, f, o; tanh' of g): the right factor of every step at once
+        c_prev = torch.cat([torch.zeros_like(c[:1]), c[:-1]])
+        slope = gates * (1 - gates)
+        slope[..., 3 * n:] = 1 - g * g
+        right = torch.cat([g, c_prev, tc, i], dim=2).mul_(slope)
+        o_dtc = o * (1 - tc * tc)  # d c(t) / d h(t)
+        d_gates = torch.empty_like(gates)
+        dh = d_hd[-1]
+        dc = dh * o_dtc[-1]
+        for t in reversed(range(steps)):
+            if t < steps - 1:
+                dh = d_hd[t] + d_gates[t + 1] @ w_h
+                dc = torch.addcmul(dc * f[t + 1], dh, o_dtc[t])
+            torch.mul(torch.cat([dc, dc, dh, dc], dim=1), right[t], out=d_gates[t])
+        flat = d_gates.view(steps * rows, 4 * n)
+        d_percept = flat.t() @ b_lam.view(steps * rows, -1)
+        d_h = d_gates[1:].reshape(-1, 4 * n).t() @ hd[:-1].reshape(-1, n) if steps > 1 else torch.zeros_like(w_h)
+        d_recurrent = torch.cat([flat.t() @ dbar.view(steps * rows, n), d_h], dim=1)
+        return d_percept, d_recurrent, flat.sum(0), None, None, None, None, None, None
+
+
+class Percepts:
+    """Perception without autograd, once per distinct (image, pose) of an episode batch: a window
+    seen at an earlier step (by any rollout of the image) is looked up, not perceived again.
+
+    Called with a step's rows, returns their ([b, λ] (rows, 2n), both cells' percept projections
+    (rows, 8n)); the feature CNN runs only on the windows no earlier call has seen."""
+
+    def __init__(self, net: AgentNet, images: torch.Tensor, window: int, capacity: int):
+        self.net, self.images, self.window = net, images, window
+        B, _, self.H, self.W = images.shape
+        n, device = net.cfg.hidden, images.device
+        self.slot = torch.full((B * self.H * self.W,), -1, dtype=torch.long, device=device)
+        self.b_lam = torch.empty(capacity, 2 * n, device=device)
+        self.pre = torch.empty(capacity, 8 * n, device=device)
+        cells = (net.belief, net.decision)
+        self.weight = torch.cat([cell.percept_weight for cell in cells])
+        self.bias = torch.cat([cell.bias for cell in cells])
+        self.size = 0
+
+    def __call__(self, image_index: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        H, W, net = self.H, self.W, self.net
+        key = (image_index * H + pose[:, 0]) * W + pose[:, 1]
+        slot = self.slot[key]
+        new = slot < 0
+        if new.any():
+            fresh = torch.unique(key[new])
+            d_image, d_pose = fresh // (H * W), torch.stack([fresh % (H * W) // W, fresh % W], dim=1)
+            obs = world.observe(self.images, d_image, d_pose, self.window)
+            b_lam = torch.cat([net.features(obs), net.pose(world.normalise_pose(d_pose, H, W, self.window))], dim=1)
+            rows = slice(self.size, self.size + len(fresh))
+            self.b_lam[rows] = b_lam
+            torch.addmm(self.bias, b_lam, self.weight.t(), out=self.pre[rows])
+            self.slot[fresh] = torch.arange(rows.start, rows.stop, device=key.device)
+            self.size = rows.stop
+            slot = self.slot[key]
+        return self.b_lam.index_select(0, slot), self.pre.index_select(0, slot)
+
+
+def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
+            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
+    """learner.rollout.rollout(policy="sample") for the paper's stage 2: (q, log p (B, R), actions, poses)."""
+    # long because: pass A's step loop and what it records for pass B read best in one piece
+    B, R, N, _ = poses0.shape
+    T, f = cfg.horizon, cfg.window
+    _, _, H, W = images.shape
+    rows, G, n, four = B * R * N, B * R, net.cfg.hidden, 4 * net.cfg.hidden
+    device = images.device
+    image_index = torch.arange(B, device=device).repeat_interleave(R * N)
+    pose = poses0.reshape(rows, 2)
+    # step 0 of rollouts that start alike (same window, zero state and inbox) is computed once per image
+    shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))
+    record = {k: [] for k in ("b_lam", "dbar", "gates", "c", "tc", "hd")}
+    perceive = Percepts(net, images, f, T * rows)
+    poses, taken = [pose], []
+    with torch.no_grad():
+        h = c = hd = cd = torch.zeros(rows, n, device=device)
+        inbox = agent_step.zero_inbox(G, N, net.cfg.message, device)
+        for t in range(T):
+            last = t == T - 1
+            if t == 0 and shared:
+                first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
+                b_lam, pre = perceive(image_index[first], pose[first])
+                dbar = agent_step.mix_messages(net, inbox[::R], mix)
+                zero = h[: B * N]
+                h, c, _, _ = fused_cell(net.belief, pre[:, :four], dbar, zero, zero)
+                step0 = fused_cell(net.decision, pre[:, four:], dbar, zero, zero) if not last else None
+
+                def widen(x):  # (B·N, ·) -> (rows, ·): the R rollouts of each image
+                    return x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1]).reshape(rows, -1)
+
+                h, c, b_lam, dbar = widen(h), widen(c), widen(b_lam), widen(dbar)
+                if step0 is not None:
+                    hd, cd, gates, tc = map(widen, step0)
+            else:
+                b_lam, pre = perceive(image_index, pose)
+                dbar = agent_step.mix_messages(net, inbox, mix)
+                h, c, _, _ = fused_cell(net.belief, pre[:, :four], dbar, h, c)
+                if not last:
+                    hd, cd, gates, tc = fused_cell(net.decision, pre[:, four:], dbar, hd, cd)
+            if last:
+                break
+            for k, v in zip(record, (b_lam, dbar, gates, cd, tc, hd)):
+                record[k].append(v)
+            if communicate:
+                inbox = net.message(h).view(G, N, -1)
+            a, _ = agent_step.choose(net.policy(hd), "sample", generator, None,
+                                     noise[t].reshape(rows) if noise is not None else None)
+            pose = world.move(pose, a, cfg.move, H, W, f)
+            poses.append(pose)
+            taken.append(a)
+        q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
+    actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
+    log_prob = torch.zeros(rows, device=device)
+    if taken:
+        cell = net.decision
+        hds = _DecisionChain.apply(cell.percept_weight, cell.recurrent_weight, cell.bias,
+                                   *(torch.stack(v) for v in record.values()))
+        logp = torch.log_softmax(net.policy(hds.view(-1, n)), dim=1).gather(1, actions.view(-1, 1))
+        log_prob = logp.view(T - 1, rows).sum(0)
+    return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), torch.stack(poses).view(T, B, R, N, 2)
