@@ -25,41 +25,52 @@ from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet, GatedCell
 
-def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> bool:
-    """Whether rollout() takes this path: sampled moves, a gradient wanted, and only the decision modules train."""
-    return (policy == "sample" and torch.is_grad_enabled() and not trains and not record_messages
-            and any(p.requires_grad for p in net.parameters_of(("decision", "policy"))))
+def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> str | None:
+    """Which two-pass way learner.rollout.rollout takes, if any: "decision" (sampled moves, a gradient
+    wanted, only the decision modules train: pass A, then the decision chain), "replay" (perception
+    trains too, --policy-trains all: pass A's moves, then the known-pose replay with autograd)."""
+    if policy != "sample" or not torch.is_grad_enabled() or record_messages:
+        return None
+    if trains:
+        return "replay"
+    return "decision" if any(p.requires_grad for p in net.parameters_of(("decision", "policy"))) else None
 
 
-def fused_cell(cell: GatedCell, pre: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+def fused_cell(cell: GatedCell, gates: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor,
+               out: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
     """GatedCell.forward without autograd, its gate arithmetic fused: (h', c', gates, tanh c').
 
-    One sigmoid covers the four gates, g's pre-activation doubled first so that tanh(x) = 2σ(2x) − 1
-    (doubling is exact; eager tanh costs 2-3x a sigmoid here); gates holds (i, f, o, g) activated."""
+    `gates` (rows, 4n) holds the percept projection and is overwritten in place with the activated
+    gates (i, f, o, g). One sigmoid covers the four, g's pre-activation doubled first so that
+    tanh(x) = 2σ(2x) − 1 (doubling is exact; eager tanh costs 2-3x a sigmoid here). `out`: buffers
+    for (c', tanh c', h')."""
     n = h.shape[1]
-    gates = torch.addmm(pre, torch.cat([dbar, h], dim=1), cell.recurrent_weight.t())
+    gates.addmm_(torch.cat([dbar, h], dim=1), cell.recurrent_weight.t())
     gates[:, 3 * n:].mul_(2)
     gates.sigmoid_()
     g = gates[:, 3 * n:].mul_(2).sub_(1)
-    c = torch.addcmul(gates[:, n:2 * n] * c, gates[:, :n], g)
-    tc = torch.sigmoid(c * 2).mul_(2).sub_(1)
-    return gates[:, 2 * n:3 * n] * tc, c, gates, tc
+    c_new, tc, h_new = out if out is not None else (torch.empty_like(c) for _ in range(3))
+    torch.mul(gates[:, n:2 * n], c, out=c_new).addcmul_(gates[:, :n], g)
+    torch.mul(c_new, 2, out=tc).sigmoid_().mul_(2).sub_(1)
+    torch.mul(gates[:, 2 * n:3 * n], tc, out=h_new)
+    return h_new, c_new, gates, tc
 
 
 class _DecisionChain(torch.autograd.Function):
     """The decision LSTM's outputs hd (T', rows, n) over inputs known after pass A, as one node.
 
     forward returns pass A's recorded hd; backward runs BPTT through the recorded gates (i, f, o, g)
-    and cell states, then each weight's gradient is one matmul over all T' steps."""
+    and cell states, then each weight's gradient is one matmul over all T' steps. The [b, λ] input
+    of step t's rows is row slot[t] of `b_lam` (one row per distinct window)."""
 
     @staticmethod
-    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, dbar, gates, c, tc, hd):
-        ctx.save_for_backward(recurrent_weight, b_lam, dbar, gates, c, tc, hd)
+    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, slot, dbar, gates, c, tc, hd):
+        ctx.save_for_backward(recurrent_weight, b_lam, slot, dbar, gates, c, tc, hd)
         return hd.clone()
 
     @staticmethod
     def backward(ctx, d_hd):
-        recurrent_weight, b_lam, dbar, gates, c, tc, hd = ctx.saved_tensors
+        recurrent_weight, b_lam, slot, dbar, gates, c, tc, hd = ctx.saved_tensors
         steps, rows, n = hd.shape
         w_h = recurrent_weight[:, n:]  # acts on the previous hd
         i, f, o, g = (gates[..., k * n:(k + 1) * n] for k in range(4))
@@ -78,32 +89,35 @@ class _DecisionChain(torch.autograd.Function):
                 dc = torch.addcmul(dc * f[t + 1], dh, o_dtc[t])
             torch.mul(torch.cat([dc, dc, dh, dc], dim=1), right[t], out=d_gates[t])
         flat = d_gates.view(steps * rows, 4 * n)
-        d_percept = flat.t() @ b_lam.view(steps * rows, -1)
+        per_window = flat.new_zeros(len(b_lam), 4 * n).index_add_(0, slot.reshape(-1), flat)
+        d_percept = per_window.t() @ b_lam
         d_h = d_gates[1:].reshape(-1, 4 * n).t() @ hd[:-1].reshape(-1, n) if steps > 1 else torch.zeros_like(w_h)
         d_recurrent = torch.cat([flat.t() @ dbar.view(steps * rows, n), d_h], dim=1)
-        return d_percept, d_recurrent, flat.sum(0), None, None, None, None, None, None
+        return d_percept, d_recurrent, flat.sum(0), None, None, None, None, None, None, None
 
 
 class Percepts:
     """Perception without autograd, once per distinct (image, pose) of an episode batch: a window
     seen at an earlier step (by any rollout of the image) is looked up, not perceived again.
 
-    Called with a step's rows, returns their ([b, λ] (rows, 2n), both cells' percept projections
-    (rows, 8n)); the feature CNN runs only on the windows no earlier call has seen."""
+    Called with a step's rows, returns their slots (rows,): [b, λ] of slot s is b_lam[s], the belief
+    and decision cells' percept projections pre[0][s] and pre[1][s]. The feature CNN runs only on the
+    windows no earlier call has seen."""
 
     def __init__(self, net: AgentNet, images: torch.Tensor, window: int, capacity: int):
         self.net, self.images, self.window = net, images, window
         B, _, self.H, self.W = images.shape
         n, device = net.cfg.hidden, images.device
         self.slot = torch.full((B * self.H * self.W,), -1, dtype=torch.long, device=device)
-        self.b_lam = torch.empty(capacity, 2 * n, device=device)
-        self.pre = torch.empty(capacity, 8 * n, device=device)
-        cells = (net.belief, net.decision)
-        self.weight = torch.cat([cell.percept_weight for cell in cells])
-        self.bias = torch.cat([cell.bias for cell in cells])
+        self.table = torch.empty(capacity, 2 * n, device=device)  # [b, λ] per slot
+        self.pre = [torch.empty(capacity, 4 * n, device=device) for _ in range(2)]  # belief, decision projections
         self.size = 0
 
-    def __call__(self, image_index: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    @property
+    def b_lam(self) -> torch.Tensor:
+        return self.table[: self.size]
+
+    def __call__(self, image_index: torch.Tensor, pose: torch.Tensor):
         H, W, net = self.H, self.W, self.net
         key = (image_index * H + pose[:, 0]) * W + pose[:, 1]
         slot = self.slot[key]
@@ -112,30 +126,35 @@ class Percepts:
             fresh = torch.unique(key[new])
             d_image, d_pose = fresh // (H * W), torch.stack([fresh % (H * W) // W, fresh % W], dim=1)
             obs = world.observe(self.images, d_image, d_pose, self.window)
-            b_lam = torch.cat([net.features(obs), net.pose(world.normalise_pose(d_pose, H, W, self.window))], dim=1)
             rows = slice(self.size, self.size + len(fresh))
-            self.b_lam[rows] = b_lam
-            torch.addmm(self.bias, b_lam, self.weight.t(), out=self.pre[rows])
+            b_lam = self.table[rows]
+            torch.cat([net.features(obs), net.pose(world.normalise_pose(d_pose, H, W, self.window))], dim=1, out=b_lam)
+            for cell, pre in zip((net.belief, net.decision), self.pre):
+                torch.addmm(cell.bias, b_lam, cell.percept_weight.t(), out=pre[rows])
             self.slot[fresh] = torch.arange(rows.start, rows.stop, device=key.device)
             self.size = rows.stop
             slot = self.slot[key]
-        return self.b_lam.index_select(0, slot), self.pre.index_select(0, slot)
+        return slot
 
 
-def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
-            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
-    """learner.rollout.rollout(policy="sample") for the paper's stage 2: (q, log p (B, R), actions, poses)."""
-    # long because: pass A's step loop and what it records for pass B read best in one piece
+def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
+           generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
+    """Pass A: the sampled episodes without autograd. (q (B, R, N, M), actions (T−1, rows), poses
+    (T, B, R, N, 2), what the decision chain's backward needs: a dict of (T−1, rows, ·) records and
+    the Percepts)."""
+    # long because: the step loop and what it records for pass B read best in one piece
     B, R, N, _ = poses0.shape
     T, f = cfg.horizon, cfg.window
     _, _, H, W = images.shape
-    rows, G, n, four = B * R * N, B * R, net.cfg.hidden, 4 * net.cfg.hidden
+    rows, G, n = B * R * N, B * R, net.cfg.hidden
     device = images.device
     image_index = torch.arange(B, device=device).repeat_interleave(R * N)
     pose = poses0.reshape(rows, 2)
     # step 0 of rollouts that start alike (same window, zero state and inbox) is computed once per image
     shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))
-    record = {k: [] for k in ("b_lam", "dbar", "gates", "c", "tc", "hd")}
+    steps = max(T - 1, 0)  # decision steps: the last observation is not followed by a move
+    rec = {k: torch.empty(steps, rows, w, device=device) for k, w in (("dbar", n), ("gates", 4 * n), ("c", n), ("tc", n), ("hd", n))}
+    rec_slot = torch.empty(steps, rows, dtype=torch.long, device=device)
     perceive = Percepts(net, images, f, T * rows)
     poses, taken = [pose], []
     with torch.no_grad():
@@ -145,28 +164,33 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
             last = t == T - 1
             if t == 0 and shared:
                 first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
-                b_lam, pre = perceive(image_index[first], pose[first])
+                slot = perceive(image_index[first], pose[first])
                 dbar = agent_step.mix_messages(net, inbox[::R], mix)
                 zero = h[: B * N]
-                h, c, _, _ = fused_cell(net.belief, pre[:, :four], dbar, zero, zero)
-                step0 = fused_cell(net.decision, pre[:, four:], dbar, zero, zero) if not last else None
+                h, c, _, _ = fused_cell(net.belief, perceive.pre[0][slot], dbar, zero, zero)
+                step0 = fused_cell(net.decision, perceive.pre[1][slot], dbar, zero, zero) if not last else None
 
-                def widen(x):  # (B·N, ·) -> (rows, ·): the R rollouts of each image
-                    return x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1]).reshape(rows, -1)
+                def widen(x, into=None):  # (B·N, ·) -> (rows, ·): the R rollouts of each image
+                    wide = x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1])
+                    return wide.reshape(rows, -1) if into is None else into.view(B, R, N, -1).copy_(wide).view(rows, -1)
 
-                h, c, b_lam, dbar = widen(h), widen(c), widen(b_lam), widen(dbar)
+                h, c = widen(h), widen(c)
                 if step0 is not None:
-                    hd, cd, gates, tc = map(widen, step0)
+                    hd, cd, _, _ = (widen(x, rec[k][0]) for x, k in zip(step0, ("hd", "c", "gates", "tc")))
+                    widen(dbar, rec["dbar"][0])
+                    rec_slot[0] = widen(slot[:, None]).view(rows)
             else:
-                b_lam, pre = perceive(image_index, pose)
+                slot = perceive(image_index, pose)
                 dbar = agent_step.mix_messages(net, inbox, mix)
-                h, c, _, _ = fused_cell(net.belief, pre[:, :four], dbar, h, c)
+                h, c, _, _ = fused_cell(net.belief, perceive.pre[0].index_select(0, slot), dbar, h, c)
                 if not last:
-                    hd, cd, gates, tc = fused_cell(net.decision, pre[:, four:], dbar, hd, cd)
+                    rec["dbar"][t] = dbar
+                    torch.index_select(perceive.pre[1], 0, slot, out=rec["gates"][t])
+                    rec_slot[t] = slot
+                    hd, cd, _, _ = fused_cell(net.decision, rec["gates"][t], dbar, hd, cd,
+                                              out=(rec["c"][t], rec["tc"][t], rec["hd"][t]))
             if last:
                 break
-            for k, v in zip(record, (b_lam, dbar, gates, cd, tc, hd)):
-                record[k].append(v)
             if communicate:
                 inbox = net.message(h).view(G, N, -1)
             a, _ = agent_step.choose(net.policy(hd), "sample", generator, None,
@@ -176,11 +200,21 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
             taken.append(a)
         q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
     actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
-    log_prob = torch.zeros(rows, device=device)
-    if taken:
+    rec["slot"] = rec_slot
+    return q, actions, torch.stack(poses).view(T, B, R, N, 2), rec, perceive
+
+
+def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
+            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
+    """learner.rollout.rollout(policy="sample") for the paper's stage 2: (q, log p (B, R), actions, poses)."""
+    B, R, N, _ = poses0.shape
+    T, rows, n = cfg.horizon, B * R * N, net.cfg.hidden
+    q, actions, poses, rec, perceive = pass_a(net, images, poses0, mix, cfg, generator, communicate, noise)
+    log_prob = torch.zeros(rows, device=images.device)
+    if len(actions):
         cell = net.decision
-        hds = _DecisionChain.apply(cell.percept_weight, cell.recurrent_weight, cell.bias,
-                                   *(torch.stack(v) for v in record.values()))
+        hds = _DecisionChain.apply(cell.percept_weight, cell.recurrent_weight, cell.bias, perceive.b_lam, rec["slot"],
+                                   rec["dbar"], rec["gates"], rec["c"], rec["tc"], rec["hd"])
         logp = torch.log_softmax(net.policy(hds.view(-1, n)), dim=1).gather(1, actions.view(-1, 1))
         log_prob = logp.view(T - 1, rows).sum(0)
-    return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), torch.stack(poses).view(T, B, R, N, 2)
+    return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), poses

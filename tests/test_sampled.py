@@ -30,15 +30,15 @@ def _net(seed=0):
     return net
 
 
-def _both(net, images, labels, poses0, mix, cfg, **kw):
-    """(loss, gradients of the decision modules, rollout) of each path."""
+def _both(net, images, labels, poses0, mix, cfg, modules=DECISION_MODULES, **kw):
+    """(loss, gradients of `modules`, rollout) of each path."""
     out = []
     for fast in (True, False):
         net.zero_grad(set_to_none=True)
         ro = rollout(net, images, poses0, mix, cfg, "sample", fast=fast, **kw)
         loss = generalized_pg_loss(ro.log_prob, reward(ro.q_bar, labels, "ce"), baseline=True)
         loss.backward()
-        out.append((loss.detach(), [p.grad.clone() for p in net.parameters_of(DECISION_MODULES)], ro))
+        out.append((loss.detach(), [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in net.parameters_of(modules)], ro))
     return out
 
 
@@ -68,6 +68,30 @@ def test_two_passes_equal_the_per_step_path(layout, graph, stride, communicate, 
         assert fast.log_prob.requires_grad and not fast.q.requires_grad
 
 
+@pytest.mark.parametrize("layout,communicate", [("inner", True), ("random", False)])
+def test_policy_trains_all_replays_pass_as_moves_with_the_per_step_paths_gradients(layout, communicate):
+    """--policy-trains all: pass A's sampled moves replayed with autograd give every module the
+    per-step path's gradients (the replay itself is tests/test_step.py's)."""
+    net = _net()
+    net.requires_grad_(True)
+    g = torch.Generator().manual_seed(4)
+    B, R, N, T = 3, 4, 2, 5
+    images, labels = torch.rand(B, MODEL.channels, H, W, generator=g), torch.randint(0, 6, (B,), generator=g)
+    poses0 = world.initial_poses(layout, B * R, N, H, W, 4, g).view(B, R, N, 2)
+    assert sampled.applies(net, "sample", True, False) == "replay"
+    (fast_loss, fast_grads, fast), (slow_loss, slow_grads, slow) = _both(
+        net, images, labels, poses0, load_graph("complete", N).mix_matrix(), WorldConfig(window=4, horizon=T, layout=layout),
+        PERCEPTION_MODULES + DECISION_MODULES, noise=torch.rand(T - 1, B, R, N, generator=g), communicate=communicate)
+    assert torch.equal(fast.actions, slow.actions) and torch.equal(fast.poses, slow.poses)
+    assert torch.allclose(fast.q_bar, slow.q_bar, atol=1e-5) and torch.allclose(fast.log_prob, slow.log_prob, atol=1e-5)
+    assert torch.allclose(fast_loss, slow_loss, atol=1e-6, rtol=1e-5)
+    assert len(fast_grads) == len(list(net.parameters()))
+    for a, b in zip(fast_grads, slow_grads):
+        assert close(a, b)
+    talking = [p.numel() for name in ("decoder", "message") for p in getattr(net, name).parameters()]
+    assert sum(gr.abs().sum() > 0 for gr in slow_grads) >= len(slow_grads) - (0 if communicate else len(talking))
+
+
 def test_two_passes_draw_from_the_generator_as_the_per_step_path_does():
     net = _net(1)
     g = torch.Generator().manual_seed(2)
@@ -85,8 +109,8 @@ def test_two_passes_draw_from_the_generator_as_the_per_step_path_does():
 
 def test_other_stages_keep_the_per_step_path():
     net = _net()
+    assert sampled.applies(net, "sample", False, False) == "decision"
     assert not sampled.applies(net, "greedy", False, False)
-    assert not sampled.applies(net, "sample", True, False)  # --policy-trains all
     assert not sampled.applies(net, "sample", False, True)  # messages recorded
     with torch.no_grad():
         assert not sampled.applies(net, "sample", False, False)  # evaluation
@@ -101,6 +125,6 @@ def test_fused_cell_equals_the_gated_cell():
     pre, dbar, h, c = (torch.randn(7, k, generator=g) * 3 for k in (4 * n, n, n, n))
     want_h, want_c = net.decision(pre, dbar, h, c)
     with torch.no_grad():
-        got_h, got_c, gates, tc = sampled.fused_cell(net.decision, pre, dbar, h, c)
+        got_h, got_c, gates, tc = sampled.fused_cell(net.decision, pre.clone(), dbar, h, c)
     assert torch.allclose(got_h, want_h, atol=1e-6) and torch.allclose(got_c, want_c, atol=1e-6)
     assert torch.allclose(tc, torch.tanh(want_c), atol=1e-6)
