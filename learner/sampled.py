@@ -100,15 +100,26 @@ class Percepts:
     """Perception without autograd, once per distinct (image, pose) of an episode batch: a window
     seen at an earlier step (by any rollout of the image) is looked up, not perceived again.
 
-    Called with a step's rows, returns their slots (rows,): [b, λ] of slot s is b_lam[s], the belief
-    and decision cells' percept projections pre[0][s] and pre[1][s]. The feature CNN runs only on the
-    windows no earlier call has seen."""
+    Poses are kept as position indices y·W' + x (W' = W − f + 1), so that a window, its pose
+    embedding λ and a move are each one lookup in a table made once per batch (all windows of the
+    images, λ of every position, every position's four moves). Called with a step's keys
+    (image · P + position), returns their slots: [b, λ] of slot s is b_lam[s], the belief and
+    decision cells' percept projections pre[0][s] and pre[1][s]."""
 
-    def __init__(self, net: AgentNet, images: torch.Tensor, window: int, capacity: int):
-        self.net, self.images, self.window = net, images, window
-        B, _, self.H, self.W = images.shape
-        n, device = net.cfg.hidden, images.device
-        self.slot = torch.full((B * self.H * self.W,), -1, dtype=torch.long, device=device)
+    def __init__(self, net: AgentNet, images: torch.Tensor, window: int, stride: int, capacity: int):
+        self.net = net
+        B, _, H, W = images.shape
+        n, device, f = net.cfg.hidden, images.device, window
+        self.wide = W - f + 1
+        self.positions = (H - f + 1) * self.wide
+        yx = torch.stack(torch.meshgrid(torch.arange(H - f + 1, device=device), torch.arange(self.wide, device=device),
+                                        indexing="ij"), dim=2).view(-1, 2)  # the pose of each position
+        # every f×f window of every image as a view (B, H', W', C, f, f): what world.observe cuts out
+        self.windows = images.unfold(2, f, 1).unfold(3, f, 1).permute(0, 2, 3, 1, 4, 5)
+        self.lam = net.pose(world.normalise_pose(yx, H, W, f))  # λ of every position
+        moved = world.move(yx.repeat_interleave(4, dim=0), torch.arange(4, device=device).repeat(self.positions), stride, H, W, f)
+        self.next = (moved[:, 0] * self.wide + moved[:, 1]).view(self.positions, 4)  # position after each action
+        self.slot = torch.full((B * self.positions,), -1, dtype=torch.long, device=device)
         self.table = torch.empty(capacity, 2 * n, device=device)  # [b, λ] per slot
         self.pre = [torch.empty(capacity, 4 * n, device=device) for _ in range(2)]  # belief, decision projections
         self.size = 0
@@ -117,18 +128,23 @@ class Percepts:
     def b_lam(self) -> torch.Tensor:
         return self.table[: self.size]
 
-    def __call__(self, image_index: torch.Tensor, pose: torch.Tensor):
-        H, W, net = self.H, self.W, self.net
-        key = (image_index * H + pose[:, 0]) * W + pose[:, 1]
+    def position(self, pose: torch.Tensor) -> torch.Tensor:
+        return pose[:, 0] * self.wide + pose[:, 1]
+
+    def pose(self, position: torch.Tensor) -> torch.Tensor:
+        return torch.stack([position // self.wide, position % self.wide], dim=-1)
+
+    def __call__(self, key: torch.Tensor) -> torch.Tensor:
+        net = self.net
         slot = self.slot[key]
         new = slot < 0
         if new.any():
             fresh = torch.unique(key[new])
-            d_image, d_pose = fresh // (H * W), torch.stack([fresh % (H * W) // W, fresh % W], dim=1)
-            obs = world.observe(self.images, d_image, d_pose, self.window)
             rows = slice(self.size, self.size + len(fresh))
             b_lam = self.table[rows]
-            torch.cat([net.features(obs), net.pose(world.normalise_pose(d_pose, H, W, self.window))], dim=1, out=b_lam)
+            image, position = fresh // self.positions, fresh % self.positions
+            obs = self.windows[image, position // self.wide, position % self.wide]
+            torch.cat([net.features(obs), self.lam[position]], dim=1, out=b_lam)
             for cell, pre in zip((net.belief, net.decision), self.pre):
                 torch.addmm(cell.bias, b_lam, cell.percept_weight.t(), out=pre[rows])
             self.slot[fresh] = torch.arange(rows.start, rows.stop, device=key.device)
@@ -145,26 +161,25 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
     # long because: the step loop and what it records for pass B read best in one piece
     B, R, N, _ = poses0.shape
     T, f = cfg.horizon, cfg.window
-    _, _, H, W = images.shape
     rows, G, n = B * R * N, B * R, net.cfg.hidden
     device = images.device
-    image_index = torch.arange(B, device=device).repeat_interleave(R * N)
-    pose = poses0.reshape(rows, 2)
     # step 0 of rollouts that start alike (same window, zero state and inbox) is computed once per image
     shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))
     steps = max(T - 1, 0)  # decision steps: the last observation is not followed by a move
     rec = {k: torch.empty(steps, rows, w, device=device) for k, w in (("dbar", n), ("gates", 4 * n), ("c", n), ("tc", n), ("hd", n))}
-    rec_slot = torch.empty(steps, rows, dtype=torch.long, device=device)
-    perceive = Percepts(net, images, f, T * rows)
-    poses, taken = [pose], []
+    rec["slot"] = torch.empty(steps, rows, dtype=torch.long, device=device)
     with torch.no_grad():
+        perceive = Percepts(net, images, f, cfg.move, T * rows)
+        offset = torch.arange(B, device=device).repeat_interleave(R * N) * perceive.positions  # image · P per row
+        position = perceive.position(poses0.reshape(rows, 2))
+        positions, taken = [position], []
         h = c = hd = cd = torch.zeros(rows, n, device=device)
         inbox = agent_step.zero_inbox(G, N, net.cfg.message, device)
         for t in range(T):
             last = t == T - 1
             if t == 0 and shared:
                 first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
-                slot = perceive(image_index[first], pose[first])
+                slot = perceive(offset[first] + position[first])
                 dbar = agent_step.mix_messages(net, inbox[::R], mix)
                 zero = h[: B * N]
                 h, c, _, _ = fused_cell(net.belief, perceive.pre[0][slot], dbar, zero, zero)
@@ -178,15 +193,15 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
                 if step0 is not None:
                     hd, cd, _, _ = (widen(x, rec[k][0]) for x, k in zip(step0, ("hd", "c", "gates", "tc")))
                     widen(dbar, rec["dbar"][0])
-                    rec_slot[0] = widen(slot[:, None]).view(rows)
+                    rec["slot"][0] = widen(slot[:, None]).view(rows)
             else:
-                slot = perceive(image_index, pose)
+                slot = perceive(offset + position)
                 dbar = agent_step.mix_messages(net, inbox, mix)
                 h, c, _, _ = fused_cell(net.belief, perceive.pre[0].index_select(0, slot), dbar, h, c)
                 if not last:
                     rec["dbar"][t] = dbar
                     torch.index_select(perceive.pre[1], 0, slot, out=rec["gates"][t])
-                    rec_slot[t] = slot
+                    rec["slot"][t] = slot
                     hd, cd, _, _ = fused_cell(net.decision, rec["gates"][t], dbar, hd, cd,
                                               out=(rec["c"][t], rec["tc"][t], rec["hd"][t]))
             if last:
@@ -195,13 +210,12 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
                 inbox = net.message(h).view(G, N, -1)
             a, _ = agent_step.choose(net.policy(hd), "sample", generator, None,
                                      noise[t].reshape(rows) if noise is not None else None)
-            pose = world.move(pose, a, cfg.move, H, W, f)
-            poses.append(pose)
+            position = perceive.next[position, a]
+            positions.append(position)
             taken.append(a)
         q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
     actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
-    rec["slot"] = rec_slot
-    return q, actions, torch.stack(poses).view(T, B, R, N, 2), rec, perceive
+    return q, actions, perceive.pose(torch.stack(positions)).view(T, B, R, N, 2), rec, perceive
 
 
 def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
