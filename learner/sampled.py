@@ -56,44 +56,77 @@ def fused_cell(cell: GatedCell, gates: torch.Tensor, dbar: torch.Tensor, h: torc
     return h_new, c_new, gates, tc
 
 
+def backward_factors(gates: torch.Tensor, c_prev: torch.Tensor, tc: torch.Tensor, right: torch.Tensor, o_dtc: torch.Tensor):
+    """What one decision step's backward multiplies by, computed in pass A while its tensors are hot:
+    d gates = [dc, dc, dh, dc] ⊙ right, right = [g·σ'(i), c(t−1)·σ'(f), tanh c·σ'(o), i·tanh'(g)],
+    and dc(t) gets dh(t) ⊙ o_dtc, o_dtc = o·(1 − tanh² c); σ'(s) = s(1 − s), tanh'(g) = 1 − g²."""
+    n = tc.shape[1]
+    i, o, g = gates[:, :n], gates[:, 2 * n:3 * n], gates[:, 3 * n:]
+    slope = torch.addcmul(gates[:, :3 * n], gates[:, :3 * n], gates[:, :3 * n], value=-1)
+    torch.mul(slope[:, :n], g, out=right[:, :n])
+    torch.mul(slope[:, n:2 * n], c_prev, out=right[:, n:2 * n])
+    torch.mul(slope[:, 2 * n:], tc, out=right[:, 2 * n:3 * n])
+    torch.addcmul(i, i * g, g, value=-1, out=right[:, 3 * n:])
+    torch.addcmul(o, o * tc, tc, value=-1, out=o_dtc)
+
+
 class _DecisionChain(torch.autograd.Function):
     """The decision LSTM's outputs hd (T', rows, n) over inputs known after pass A, as one node.
 
-    forward returns pass A's recorded hd; backward runs BPTT through the recorded gates (i, f, o, g)
-    and cell states, then each weight's gradient is one matmul over all T' steps. The [b, λ] input
-    of step t's rows is row slot[t] of `b_lam` (one row per distinct window)."""
+    forward returns pass A's recorded hd; backward runs BPTT with the factors pass A recorded
+    (backward_factors; the forget gate f from the activated gates), then each weight's gradient is
+    one matmul over all T' steps. The [b, λ] input of step t's rows is row slot[t] of `b_lam`
+    (one row per distinct window)."""
 
     @staticmethod
-    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, slot, dbar, gates, c, tc, hd):
-        ctx.save_for_backward(recurrent_weight, b_lam, slot, dbar, gates, c, tc, hd)
+    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, slot, dbar, gates, right, o_dtc, hd):
+        ctx.save_for_backward(recurrent_weight, b_lam, slot, dbar, gates, right, o_dtc, hd)
         return hd.clone()
 
     @staticmethod
     def backward(ctx, d_hd):
-        recurrent_weight, b_lam, slot, dbar, gates, c, tc, hd = ctx.saved_tensors
+        recurrent_weight, b_lam, slot, dbar, gates, right, o_dtc, hd = ctx.saved_tensors
         steps, rows, n = hd.shape
         w_h = recurrent_weight[:, n:]  # acts on the previous hd
-        i, f, o, g = (gates[..., k * n:(k + 1) * n] for k in range(4))
-        # d gates(t) = [dc·g, dc·c(t−1), dh·tanh c, dc·i] ⊙ (σ' of i, f, o; tanh' of g): the right factor of every step at once
-        c_prev = torch.cat([torch.zeros_like(c[:1]), c[:-1]])
-        slope = gates * (1 - gates)
-        slope[..., 3 * n:] = 1 - g * g
-        right = torch.cat([g, c_prev, tc, i], dim=2).mul_(slope)
-        o_dtc = o * (1 - tc * tc)  # d c(t) / d h(t)
+        f = gates[..., n:2 * n]
         d_gates = torch.empty_like(gates)
         dh = d_hd[-1]
         dc = dh * o_dtc[-1]
         for t in reversed(range(steps)):
             if t < steps - 1:
-                dh = d_hd[t] + d_gates[t + 1] @ w_h
+                dh = torch.addmm(d_hd[t], d_gates[t + 1], w_h)
                 dc = torch.addcmul(dc * f[t + 1], dh, o_dtc[t])
-            torch.mul(torch.cat([dc, dc, dh, dc], dim=1), right[t], out=d_gates[t])
+            dg = d_gates[t]
+            torch.mul(right[t].view(rows, 4, n), dc[:, None], out=dg.view(rows, 4, n))
+            torch.mul(right[t][:, 2 * n:3 * n], dh, out=dg[:, 2 * n:3 * n])
         flat = d_gates.view(steps * rows, 4 * n)
         per_window = flat.new_zeros(len(b_lam), 4 * n).index_add_(0, slot.reshape(-1), flat)
         d_percept = per_window.t() @ b_lam
         d_h = d_gates[1:].reshape(-1, 4 * n).t() @ hd[:-1].reshape(-1, n) if steps > 1 else torch.zeros_like(w_h)
         d_recurrent = torch.cat([flat.t() @ dbar.view(steps * rows, n), d_h], dim=1)
         return d_percept, d_recurrent, flat.sum(0), None, None, None, None, None, None, None
+
+
+def mixer(mix: torch.Tensor):
+    """agents/step.mix_messages as a lookup: d̄ of local agent l is Σ_k mix[l, k]·decoded[k] over its
+    in-neighbours k, so for rows (G, L) it gathers them instead of permuting the inbox for a matmul;
+    with one in-neighbour each of weight 1 (a directed ring, two agents on a complete graph) it is
+    one gather, exactly the matmul's values."""
+    L, K = mix.shape
+    ins = [row.nonzero().flatten().tolist() for row in mix]
+    width = max(1, max(len(k) for k in ins))
+    index = torch.tensor([k + [0] * (width - len(k)) for k in ins], dtype=torch.long, device=mix.device)  # (L, width)
+    weight = torch.stack([torch.cat([mix[l, k], mix.new_zeros(width - len(k))]) if k else mix.new_zeros(width)
+                          for l, k in enumerate(ins)])
+    single = width == 1 and all(len(k) == 1 for k in ins) and bool((weight == 1).all())
+
+    def apply(net: AgentNet, inbox: torch.Tensor) -> torch.Tensor:
+        decoded = net.decoder(inbox)  # (G, K, n)
+        if single:
+            return decoded[:, index[:, 0]].reshape(-1, decoded.shape[-1])
+        return (decoded[:, index] * weight[None, :, :, None]).sum(2).reshape(-1, decoded.shape[-1])
+
+    return apply
 
 
 class Percepts:
@@ -166,7 +199,8 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
     # step 0 of rollouts that start alike (same window, zero state and inbox) is computed once per image
     shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))
     steps = max(T - 1, 0)  # decision steps: the last observation is not followed by a move
-    rec = {k: torch.empty(steps, rows, w, device=device) for k, w in (("dbar", n), ("gates", 4 * n), ("c", n), ("tc", n), ("hd", n))}
+    rec = {k: torch.empty(steps, rows, w, device=device)
+           for k, w in (("dbar", n), ("gates", 4 * n), ("right", 4 * n), ("o_dtc", n), ("hd", n))}
     rec["slot"] = torch.empty(steps, rows, dtype=torch.long, device=device)
     with torch.no_grad():
         perceive = Percepts(net, images, f, cfg.move, T * rows)
@@ -175,15 +209,19 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
         positions, taken = [position], []
         h = c = hd = cd = torch.zeros(rows, n, device=device)
         inbox = agent_step.zero_inbox(G, N, net.cfg.message, device)
+        mix_messages = mixer(mix)
         for t in range(T):
             last = t == T - 1
             if t == 0 and shared:
                 first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
                 slot = perceive(offset[first] + position[first])
-                dbar = agent_step.mix_messages(net, inbox[::R], mix)
+                dbar = mix_messages(net, inbox[::R])
                 zero = h[: B * N]
                 h, c, _, _ = fused_cell(net.belief, perceive.pre[0][slot], dbar, zero, zero)
                 step0 = fused_cell(net.decision, perceive.pre[1][slot], dbar, zero, zero) if not last else None
+                if step0 is not None:
+                    right, o_dtc = torch.empty_like(step0[2]), torch.empty_like(zero)
+                    backward_factors(step0[2], zero, step0[3], right, o_dtc)
 
                 def widen(x, into=None):  # (B·N, ·) -> (rows, ·): the R rollouts of each image
                     wide = x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1])
@@ -191,19 +229,22 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
 
                 h, c = widen(h), widen(c)
                 if step0 is not None:
-                    hd, cd, _, _ = (widen(x, rec[k][0]) for x, k in zip(step0, ("hd", "c", "gates", "tc")))
-                    widen(dbar, rec["dbar"][0])
+                    hd, cd = widen(step0[0], rec["hd"][0]), widen(step0[1])
+                    for x, k in ((step0[2], "gates"), (right, "right"), (o_dtc, "o_dtc"), (dbar, "dbar")):
+                        widen(x, rec[k][0])
                     rec["slot"][0] = widen(slot[:, None]).view(rows)
             else:
                 slot = perceive(offset + position)
-                dbar = agent_step.mix_messages(net, inbox, mix)
+                dbar = mix_messages(net, inbox)
                 h, c, _, _ = fused_cell(net.belief, perceive.pre[0].index_select(0, slot), dbar, h, c)
                 if not last:
                     rec["dbar"][t] = dbar
                     torch.index_select(perceive.pre[1], 0, slot, out=rec["gates"][t])
                     rec["slot"][t] = slot
-                    hd, cd, _, _ = fused_cell(net.decision, rec["gates"][t], dbar, hd, cd,
-                                              out=(rec["c"][t], rec["tc"][t], rec["hd"][t]))
+                    c_prev = cd
+                    hd, cd, gates, tc = fused_cell(net.decision, rec["gates"][t], dbar, hd, cd,
+                                                   out=(torch.empty_like(cd), torch.empty_like(cd), rec["hd"][t]))
+                    backward_factors(gates, c_prev, tc, rec["right"][t], rec["o_dtc"][t])
             if last:
                 break
             if communicate:
@@ -228,7 +269,7 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
     if len(actions):
         cell = net.decision
         hds = _DecisionChain.apply(cell.percept_weight, cell.recurrent_weight, cell.bias, perceive.b_lam, rec["slot"],
-                                   rec["dbar"], rec["gates"], rec["c"], rec["tc"], rec["hd"])
+                                   rec["dbar"], rec["gates"], rec["right"], rec["o_dtc"], rec["hd"])
         logp = torch.log_softmax(net.policy(hds.view(-1, n)), dim=1).gather(1, actions.view(-1, 1))
         log_prob = logp.view(T - 1, rows).sum(0)
     return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), poses

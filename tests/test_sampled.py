@@ -128,3 +128,17 @@ def test_fused_cell_equals_the_gated_cell():
         got_h, got_c, gates, tc = sampled.fused_cell(net.decision, pre.clone(), dbar, h, c)
     assert torch.allclose(got_h, want_h, atol=1e-6) and torch.allclose(got_c, want_c, atol=1e-6)
     assert torch.allclose(tc, torch.tanh(want_c), atol=1e-6)
+
+
+@pytest.mark.parametrize("spec,n", [("complete", 2), ("complete", 3), ("directed-ring", 3), ("star", 4), ("ring", 4)])
+def test_mixer_equals_mix_messages(spec, n):
+    from agents import step as agent_step
+
+    net = _net()
+    mix = load_graph(spec, n).mix_matrix()
+    inbox = torch.randn(5, n, MODEL.message, generator=torch.Generator().manual_seed(6))
+    want = agent_step.mix_messages(net, inbox, mix)
+    got = sampled.mixer(mix)(net, inbox)
+    assert got.shape == want.shape and torch.allclose(got, want, atol=1e-6)
+    if spec in ("complete", "directed-ring") and (spec != "complete" or n == 2):
+        assert torch.equal(got, want)  # one in-neighbour of weight 1: the very same values
