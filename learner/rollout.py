@@ -22,6 +22,7 @@ from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
 from learner import sampled
+from learner.lazy_percepts import LazyPercepts
 
 POLICIES = ("uniform", "sample", "greedy", "replay")
 
@@ -229,8 +230,9 @@ def rollout(
     `compile` (--compile) runs the T steps of the known-pose policies (uniform, replay) through
     torch.compile: the same operations, fused (tests/test_compile.py checks it against eager). The paper's
     stage 2 (sampled moves, only the decision modules training) runs in learner/sampled.py's two passes, and
-    --policy-trains all as pass A's moves replayed; `fast=False` keeps both on the per-step autograd path,
-    which tests/test_sampled.py compares them with."""
+    where perception trains with moves drawn step by step (--policy-trains all) it is perceived through
+    learner/lazy_percepts.py; `fast=False` keeps both on the per-step path, which tests/test_sampled.py
+    compares them with."""
     # long because: the checks, the known poses' perception and both ways into _time_loop (known moves, or
     # moves drawn step by step) read best side by side: they must give the same episodes (tests/test_step.py)
     if policy not in POLICIES:
@@ -244,14 +246,9 @@ def rollout(
     pose = poses0.reshape(rows, 2)
 
     trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
-    two_pass = sampled.applies(net, policy, trains, record_messages) if fast else None
-    if two_pass == "decision":
+    if fast and sampled.applies(net, policy, trains, record_messages):
         q, log_prob, taken_moves, seen_poses = sampled.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
         return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
-    if two_pass == "replay":
-        moves = sampled.pass_a(net, images, poses0, mix, cfg, generator, communicate, noise)[1]
-        return rollout(net, images, poses0, mix, cfg, "replay", actions=moves.view(T - 1, B, R, N), communicate=communicate,
-                       compile=compile)
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
     # step 0 of rollouts that start alike is computed once per image
@@ -271,8 +268,11 @@ def rollout(
         poses_out = all_poses.view(T, B, R, N, 2)
     else:
         seen = [pose]
+        lazy = LazyPercepts(net, images, f, T * rows) if fast and trains else None  # perception trains: one batched backward
 
         def percept_at(t: int) -> torch.Tensor:
+            if lazy is not None:
+                return lazy(image_index, seen[-1])
             return perceive_rows(net, images, image_index, seen[-1], f, decide, trains)
 
         def act(t: int, logits: torch.Tensor):

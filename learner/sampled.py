@@ -25,15 +25,11 @@ from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet, GatedCell
 
-def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> str | None:
-    """Which two-pass way learner.rollout.rollout takes, if any: "decision" (sampled moves, a gradient
-    wanted, only the decision modules train: pass A, then the decision chain), "replay" (perception
-    trains too, --policy-trains all: pass A's moves, then the known-pose replay with autograd)."""
-    if policy != "sample" or not torch.is_grad_enabled() or record_messages:
-        return None
-    if trains:
-        return "replay"
-    return "decision" if any(p.requires_grad for p in net.parameters_of(("decision", "policy"))) else None
+def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> bool:
+    """Whether learner.rollout.rollout takes this path: sampled moves, a gradient wanted, and only the
+    decision modules train (`trains`: agents/step.perception_trains)."""
+    return (policy == "sample" and torch.is_grad_enabled() and not trains and not record_messages
+            and any(p.requires_grad for p in net.parameters_of(("decision", "policy"))))
 
 
 def fused_cell(cell: GatedCell, gates: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor,

@@ -69,16 +69,16 @@ def test_two_passes_equal_the_per_step_path(layout, graph, stride, communicate, 
 
 
 @pytest.mark.parametrize("layout,communicate", [("inner", True), ("random", False)])
-def test_policy_trains_all_replays_pass_as_moves_with_the_per_step_paths_gradients(layout, communicate):
-    """--policy-trains all: pass A's sampled moves replayed with autograd give every module the
-    per-step path's gradients (the replay itself is tests/test_step.py's)."""
+def test_policy_trains_all_perceives_lazily_with_the_per_step_paths_gradients(layout, communicate):
+    """--policy-trains all: perception once per distinct window of the batch (learner/lazy_percepts.py)
+    gives every module the per-step path's loss and gradients."""
     net = _net()
     net.requires_grad_(True)
     g = torch.Generator().manual_seed(4)
     B, R, N, T = 3, 4, 2, 5
     images, labels = torch.rand(B, MODEL.channels, H, W, generator=g), torch.randint(0, 6, (B,), generator=g)
     poses0 = world.initial_poses(layout, B * R, N, H, W, 4, g).view(B, R, N, 2)
-    assert sampled.applies(net, "sample", True, False) == "replay"
+    assert not sampled.applies(net, "sample", True, False)
     (fast_loss, fast_grads, fast), (slow_loss, slow_grads, slow) = _both(
         net, images, labels, poses0, load_graph("complete", N).mix_matrix(), WorldConfig(window=4, horizon=T, layout=layout),
         PERCEPTION_MODULES + DECISION_MODULES, noise=torch.rand(T - 1, B, R, N, generator=g), communicate=communicate)
@@ -109,7 +109,8 @@ def test_two_passes_draw_from_the_generator_as_the_per_step_path_does():
 
 def test_other_stages_keep_the_per_step_path():
     net = _net()
-    assert sampled.applies(net, "sample", False, False) == "decision"
+    assert sampled.applies(net, "sample", False, False)
+    assert not sampled.applies(net, "sample", True, False)  # --policy-trains all
     assert not sampled.applies(net, "greedy", False, False)
     assert not sampled.applies(net, "sample", False, True)  # messages recorded
     with torch.no_grad():
