@@ -22,7 +22,7 @@ from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
 from learner import sampled
-from learner.lazy_percepts import LazyPercepts
+from learner import sampled_all
 
 POLICIES = ("uniform", "sample", "greedy", "replay")
 
@@ -230,9 +230,8 @@ def rollout(
     `compile` (--compile) runs the T steps of the known-pose policies (uniform, replay) through
     torch.compile: the same operations, fused (tests/test_compile.py checks it against eager). The paper's
     stage 2 (sampled moves, only the decision modules training) runs in learner/sampled.py's two passes, and
-    where perception trains with moves drawn step by step (--policy-trains all) it is perceived through
-    learner/lazy_percepts.py; `fast=False` keeps both on the per-step path, which tests/test_sampled.py
-    compares them with."""
+    with every module training (--policy-trains all) in learner/sampled_all.py; `fast=False` keeps both on
+    the per-step path, which tests/test_sampled.py compares them with."""
     # long because: the checks, the known poses' perception and both ways into _time_loop (known moves, or
     # moves drawn step by step) read best side by side: they must give the same episodes (tests/test_step.py)
     if policy not in POLICIES:
@@ -248,6 +247,9 @@ def rollout(
     trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
     if fast and sampled.applies(net, policy, trains, record_messages):
         q, log_prob, taken_moves, seen_poses = sampled.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
+        return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
+    if fast and sampled_all.applies(policy, trains, record_messages):
+        q, log_prob, taken_moves, seen_poses = sampled_all.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
         return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
@@ -268,11 +270,8 @@ def rollout(
         poses_out = all_poses.view(T, B, R, N, 2)
     else:
         seen = [pose]
-        lazy = LazyPercepts(net, images, f, T * rows) if fast and trains else None  # perception trains: one batched backward
 
         def percept_at(t: int) -> torch.Tensor:
-            if lazy is not None:
-                return lazy(image_index, seen[-1])
             return perceive_rows(net, images, image_index, seen[-1], f, decide, trains)
 
         def act(t: int, logits: torch.Tensor):

@@ -1,0 +1,211 @@
+"""Stage 2 with --policy-trains all: sampled rollouts where every module trains, in one pass with
+autograd, its perception once per distinct (image, pose) of the whole batch with one batched
+backward, and the LSTM cells' gate arithmetic one autograd node each (_Cell).
+
+Perception (LazyPercepts):
+The policy's sampled moves make the episodes run step by step, so each step's windows are known
+only then. learner.rollout.perceive_rows perceives the distinct windows of one step (about 85% of
+the rows at f=4, T=7, N_r=4 with an untrained policy), each step with its own autograd graph;
+across all steps only about 47% of the rows are distinct. LazyPercepts perceives a window the
+first time any step meets it, without autograd, into a table, and gives each step its rows
+through a gather whose backward adds into one gradient table. The table itself is the output of
+one autograd node (_Table) that every step's gather hangs from, so autograd runs its backward once,
+after all of them: it perceives the table's windows again, in one batch with autograd, and
+backpropagates the summed gradient through that (as activation checkpointing does).
+
+The cells (_Cell): agents/net.GatedCell's elementwise part (sigmoids, tanh, the cell update) as
+one node whose backward writes the four gates' gradient into one tensor, where autograd's graph
+of it holds a dozen nodes and a zero-filled (rows, 4n) gradient per gate slice; tanh is 2σ(2x) − 1
+as in learner/sampled.fused_cell.
+
+rollout() gives learner.rollout.rollout(policy="sample")'s episodes, log p and q, and the same
+loss and gradients (tests/test_sampled.py compares them with the per-step path's).
+"""
+from __future__ import annotations
+
+import torch
+
+from agents import step as agent_step
+from agents import world
+from agents.config import WorldConfig
+from agents.net import AgentNet, GatedCell
+from learner.sampled import mixer
+
+PERCEIVING = ("features", "pose")  # with the cells' percept weights and biases: what agents/step.perceive uses
+
+
+class _Table(torch.autograd.Function):
+    """A (1,) anchor standing for the percept table; its backward is the table's batched backward."""
+
+    @staticmethod
+    def forward(ctx, table, *params):
+        ctx.table = table
+        return params[0].new_zeros(1)
+
+    @staticmethod
+    def backward(ctx, _):
+        grads = ctx.table.backward()
+        ctx.table = None
+        return (None, *grads)
+
+
+class _Rows(torch.autograd.Function):
+    """Rows `slot` of the percept table, as (belief part, decision part); backward adds their
+    gradient into the table's."""
+
+    @staticmethod
+    def forward(ctx, anchor, table, slot):
+        ctx.table = table
+        ctx.save_for_backward(slot)
+        four = table.values.shape[1] // 2
+        return table.values[:, :four].index_select(0, slot), table.values[:, four:].index_select(0, slot)
+
+    @staticmethod
+    def backward(ctx, d_belief, d_decision):
+        (slot,) = ctx.saved_tensors
+        ctx.table.accumulate(slot, d_belief, d_decision)
+        return d_belief.new_zeros(1), None, None
+
+
+class LazyPercepts:
+    """agents/step.perceive for a step's rows (image_index, pose) as its belief and decision parts,
+    (rows, 4n) each, from a table filled as windows are first seen; differentiable in the
+    perception weights (see the module doc)."""
+
+    def __init__(self, net: AgentNet, images: torch.Tensor, window: int, capacity: int):
+        self.net, self.images, self.window = net, images, window
+        B, _, self.H, self.W = images.shape
+        device = images.device
+        self.slot = torch.full((B * self.H * self.W,), -1, dtype=torch.long, device=device)
+        self.values = torch.empty(capacity, 8 * net.cfg.hidden, device=device)
+        self.size, self.keys, self.grad = 0, [], None
+        cells = [p for cell in (net.belief, net.decision) for p in (cell.percept_weight, cell.bias)]
+        self.params = [p for p in net.parameters_of(PERCEIVING) + cells if p.requires_grad]
+        self.anchor = _Table.apply(self, *self.params)
+
+    def perceive(self, keys: torch.Tensor) -> torch.Tensor:
+        H, W, f = self.H, self.W, self.window
+        image, flat = keys // (H * W), keys % (H * W)
+        pose = torch.stack([flat // W, flat % W], dim=1)
+        obs = world.observe(self.images, image, pose, f)
+        return agent_step.perceive(self.net, obs, world.normalise_pose(pose, H, W, f), True, True)
+
+    def __call__(self, image_index: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (image_index * self.H + pose[:, 0]) * self.W + pose[:, 1]
+        slot = self.slot[key]
+        new = slot < 0
+        if new.any():
+            fresh = torch.unique(key[new])
+            rows = slice(self.size, self.size + len(fresh))
+            with torch.no_grad():
+                self.values[rows] = self.perceive(fresh)
+            self.slot[fresh] = torch.arange(rows.start, rows.stop, device=key.device)
+            self.keys.append(fresh)
+            self.size = rows.stop
+            slot = self.slot[key]
+        return _Rows.apply(self.anchor, self, slot)
+
+    def accumulate(self, slot: torch.Tensor, d_belief: torch.Tensor, d_decision: torch.Tensor) -> None:
+        four = d_belief.shape[1]
+        if self.grad is None:
+            self.grad = d_belief.new_zeros(self.size, 2 * four)
+        self.grad[:, :four].index_add_(0, slot, d_belief)
+        self.grad[:, four:].index_add_(0, slot, d_decision)
+
+    def backward(self) -> tuple[torch.Tensor | None, ...]:
+        if self.grad is None or not self.params:
+            return (None,) * len(self.params)
+        with torch.enable_grad():
+            values = self.perceive(torch.cat(self.keys))
+            return torch.autograd.grad(values, self.params, self.grad, allow_unused=True)
+
+
+class _Cell(torch.autograd.Function):
+    """(h', c') of an LSTM cell from its gate pre-activations (rows, 4n), order (i, f, o, g), and c."""
+
+    @staticmethod
+    def forward(ctx, gates, c):
+        n = c.shape[1]
+        act = gates * gates.new_tensor([1.0] * (3 * n) + [2.0] * n)  # tanh(x) = 2σ(2x) − 1 for g
+        act.sigmoid_()
+        g = act[:, 3 * n:].mul_(2).sub_(1)
+        c_new = torch.addcmul(act[:, n:2 * n] * c, act[:, :n], g)
+        tc = torch.mul(c_new, 2).sigmoid_().mul_(2).sub_(1)
+        ctx.save_for_backward(act, c, tc)
+        return act[:, 2 * n:3 * n] * tc, c_new
+
+    @staticmethod
+    def backward(ctx, dh, dc):
+        act, c, tc = ctx.saved_tensors
+        n = c.shape[1]
+        i, f, o, g = (act[:, k * n:(k + 1) * n] for k in range(4))
+        dc = torch.addcmul(dc, dh, torch.addcmul(o, o * tc, tc, value=-1))  # + dh·o·(1 − tanh² c)
+        slope = torch.addcmul(act[:, :3 * n], act[:, :3 * n], act[:, :3 * n], value=-1)  # σ' = s(1 − s)
+        d = torch.empty_like(act)
+        torch.mul(dc * g, slope[:, :n], out=d[:, :n])
+        torch.mul(dc * c, slope[:, n:2 * n], out=d[:, n:2 * n])
+        torch.mul(dh * tc, slope[:, 2 * n:], out=d[:, 2 * n:3 * n])
+        torch.mul(dc * i, torch.addcmul(torch.ones_like(g), g, g, value=-1), out=d[:, 3 * n:])
+        return d, dc * f
+
+
+def cell(module: GatedCell, pre: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+    """agents/net.GatedCell.forward, its elementwise part one autograd node (_Cell)."""
+    return _Cell.apply(torch.addmm(pre, torch.cat([dbar, h], dim=1), module.recurrent_weight.t()), c)
+
+
+def applies(policy: str, trains: bool, record_messages: bool) -> bool:
+    """Whether learner.rollout.rollout takes this path: moves sampled step by step and a gradient
+    reaching perception (`trains`: agents/step.perception_trains, which asks for autograd too)."""
+    return policy == "sample" and trains and not record_messages
+
+
+def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
+            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
+    """learner.rollout.rollout(policy="sample") where perception trains: (q, log p (B, R), actions, poses)."""
+    # long because: one step loop, the shared first step beside the others, as learner/rollout.py's _time_loop
+    B, R, N, _ = poses0.shape
+    T, f = cfg.horizon, cfg.window
+    _, _, H, W = images.shape
+    rows, G, n = B * R * N, B * R, net.cfg.hidden
+    device = images.device
+    image_index = torch.arange(B, device=device).repeat_interleave(R * N)
+    pose = poses0.reshape(rows, 2)
+    shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))  # step 0 alike for the R rollouts
+    percepts, mixing = LazyPercepts(net, images, f, T * rows), mixer(mix)
+    h = c = hd = cd = torch.zeros(rows, n, device=device)
+    inbox = agent_step.zero_inbox(G, N, net.cfg.message, device)
+    log_prob, taken, seen = torch.zeros(rows, device=device), [], [pose]
+    for t in range(T):
+        last = t == T - 1
+        if t == 0 and shared:
+            first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
+            pre_b, pre_d = percepts(image_index[first], pose[first])
+            dbar, zero = mixing(net, inbox[::R]), h[: B * N]
+            small = list(cell(net.belief, pre_b, dbar, zero, zero))
+            if not last:
+                hd, cd = cell(net.decision, pre_d, dbar, zero, zero)
+                small += [hd, cd, net.policy(hd)]
+            # the R rollouts of each image: expanded, so the backward sums their gradients
+            h, c, *rest = (x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1]).reshape(rows, -1) for x in small)
+            if not last:
+                hd, cd, logits = rest
+        else:
+            pre_b, pre_d = percepts(image_index, pose)
+            dbar = mixing(net, inbox)
+            h, c = cell(net.belief, pre_b, dbar, h, c)
+            if not last:
+                hd, cd = cell(net.decision, pre_d, dbar, hd, cd)
+                logits = net.policy(hd)
+        if last:
+            break
+        if communicate:
+            inbox = net.message(h).view(G, N, -1)
+        a, logp = agent_step.choose(logits, "sample", generator, None, noise[t].reshape(rows) if noise is not None else None)
+        log_prob = log_prob + logp
+        pose = world.move(pose, a, cfg.move, H, W, f)
+        seen.append(pose)
+        taken.append(a)
+    q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
+    actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
+    return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), torch.stack(seen).view(T, B, R, N, 2)
