@@ -1,9 +1,6 @@
 """Stage 2 with --policy-trains all: sampled rollouts where every module trains, in one pass with
 autograd, its perception once per distinct (image, pose) of the whole batch with one batched
-backward, and the LSTM cells' gate arithmetic one autograd node each (_Cell).
-
-Perception (LazyPercepts):
-The policy's sampled moves make the episodes run step by step, so each step's windows are known
+backward (LazyPercepts). The policy's sampled moves make the episodes run step by step, so each step's windows are known
 only then. learner.rollout.perceive_rows perceives the distinct windows of one step (about 85% of
 the rows at f=4, T=7, N_r=4 with an untrained policy), each step with its own autograd graph;
 across all steps only about 47% of the rows are distinct. LazyPercepts perceives a window the
@@ -12,11 +9,6 @@ through a gather whose backward adds into one gradient table. The table itself i
 one autograd node (_Table) that every step's gather hangs from, so autograd runs its backward once,
 after all of them: it perceives the table's windows again, in one batch with autograd, and
 backpropagates the summed gradient through that (as activation checkpointing does).
-
-The cells (_Cell): agents/net.GatedCell's elementwise part (sigmoids, tanh, the cell update) as
-one node whose backward writes the four gates' gradient into one tensor, where autograd's graph
-of it holds a dozen nodes and a zero-filled (rows, 4n) gradient per gate slice; tanh is 2σ(2x) − 1
-as in learner/sampled.fused_cell.
 
 rollout() gives learner.rollout.rollout(policy="sample")'s episodes, log p and q, and the same
 loss and gradients (tests/test_sampled.py compares them with the per-step path's).
@@ -28,7 +20,7 @@ import torch
 from agents import step as agent_step
 from agents import world
 from agents.config import WorldConfig
-from agents.net import AgentNet, GatedCell
+from agents.net import AgentNet
 from learner.sampled import mixer
 
 PERCEIVING = ("features", "pose")  # with the cells' percept weights and biases: what agents/step.perceive uses
@@ -120,40 +112,6 @@ class LazyPercepts:
             return torch.autograd.grad(values, self.params, self.grad, allow_unused=True)
 
 
-class _Cell(torch.autograd.Function):
-    """(h', c') of an LSTM cell from its gate pre-activations (rows, 4n), order (i, f, o, g), and c."""
-
-    @staticmethod
-    def forward(ctx, gates, c):
-        n = c.shape[1]
-        act = gates * gates.new_tensor([1.0] * (3 * n) + [2.0] * n)  # tanh(x) = 2σ(2x) − 1 for g
-        act.sigmoid_()
-        g = act[:, 3 * n:].mul_(2).sub_(1)
-        c_new = torch.addcmul(act[:, n:2 * n] * c, act[:, :n], g)
-        tc = torch.mul(c_new, 2).sigmoid_().mul_(2).sub_(1)
-        ctx.save_for_backward(act, c, tc)
-        return act[:, 2 * n:3 * n] * tc, c_new
-
-    @staticmethod
-    def backward(ctx, dh, dc):
-        act, c, tc = ctx.saved_tensors
-        n = c.shape[1]
-        i, f, o, g = (act[:, k * n:(k + 1) * n] for k in range(4))
-        dc = torch.addcmul(dc, dh, torch.addcmul(o, o * tc, tc, value=-1))  # + dh·o·(1 − tanh² c)
-        slope = torch.addcmul(act[:, :3 * n], act[:, :3 * n], act[:, :3 * n], value=-1)  # σ' = s(1 − s)
-        d = torch.empty_like(act)
-        torch.mul(dc * g, slope[:, :n], out=d[:, :n])
-        torch.mul(dc * c, slope[:, n:2 * n], out=d[:, n:2 * n])
-        torch.mul(dh * tc, slope[:, 2 * n:], out=d[:, 2 * n:3 * n])
-        torch.mul(dc * i, torch.addcmul(torch.ones_like(g), g, g, value=-1), out=d[:, 3 * n:])
-        return d, dc * f
-
-
-def cell(module: GatedCell, pre: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
-    """agents/net.GatedCell.forward, its elementwise part one autograd node (_Cell)."""
-    return _Cell.apply(torch.addmm(pre, torch.cat([dbar, h], dim=1), module.recurrent_weight.t()), c)
-
-
 def applies(policy: str, trains: bool, record_messages: bool) -> bool:
     """Whether learner.rollout.rollout takes this path: moves sampled step by step and a gradient
     reaching perception (`trains`: agents/step.perception_trains, which asks for autograd too)."""
@@ -182,9 +140,9 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
             first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
             pre_b, pre_d = percepts(image_index[first], pose[first])
             dbar, zero = mixing(net, inbox[::R]), h[: B * N]
-            small = list(cell(net.belief, pre_b, dbar, zero, zero))
+            small = list(net.belief(pre_b, dbar, zero, zero))
             if not last:
-                hd, cd = cell(net.decision, pre_d, dbar, zero, zero)
+                hd, cd = net.decision(pre_d, dbar, zero, zero)
                 small += [hd, cd, net.policy(hd)]
             # the R rollouts of each image: expanded, so the backward sums their gradients
             h, c, *rest = (x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1]).reshape(rows, -1) for x in small)
@@ -193,9 +151,9 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
         else:
             pre_b, pre_d = percepts(image_index, pose)
             dbar = mixing(net, inbox)
-            h, c = cell(net.belief, pre_b, dbar, h, c)
+            h, c = net.belief(pre_b, dbar, h, c)
             if not last:
-                hd, cd = cell(net.decision, pre_d, dbar, hd, cd)
+                hd, cd = net.decision(pre_d, dbar, hd, cd)
                 logits = net.policy(hd)
         if last:
             break

@@ -144,25 +144,3 @@ def test_mixer_equals_mix_messages(spec, n):
     if spec in ("complete", "directed-ring") and (spec != "complete" or n == 2):
         assert torch.equal(got, want)  # one in-neighbour of weight 1: the very same values
 
-
-def test_cell_node_equals_the_gated_cell_in_value_and_gradient():
-    from learner.sampled_all import cell
-
-    net = _net()
-    net.requires_grad_(True)
-    g = torch.Generator().manual_seed(8)
-    n = MODEL.hidden
-    inputs = [(torch.randn(9, k, generator=g) * 2).requires_grad_() for k in (4 * n, n, n, n)]
-    probes = [torch.randn(9, n, generator=g) for _ in range(2)]
-    results = []
-    for fn in (net.decision, lambda *x: cell(net.decision, *x)):
-        net.zero_grad()
-        h, c = fn(*inputs)
-        ((h * probes[0]).sum() + (c * probes[1]).sum()).backward()
-        results.append([h.detach(), c.detach()] + [x.grad.clone() for x in inputs]
-                       + [p.grad.clone() for p in net.decision.parameters() if p.grad is not None])
-        for x in inputs:
-            x.grad = None
-    assert len(results[0]) == len(results[1]) == 6 + 1  # h, c, 4 inputs, the recurrent weight
-    for a, b in zip(*results):
-        assert torch.allclose(a, b, atol=1e-6, rtol=1e-5)
