@@ -8,6 +8,9 @@ thread, and the medians (and 20th percentiles) of each are compared: drift hits 
     PYTHONPATH=benchmarks python benchmarks/paired_updates.py --stage 1 --batch-size 32 --updates 80
 
 Batch 32 at one thread is one process's share of a batch of 64 under --nproc 2. Prints one JSON line.
+`--clock cpu` times each update by this process's CPU time (time.process_time) instead of the wall
+clock: on a machine shared with other jobs, the time the scheduler gives them is then not counted
+(at --threads 1 it is the update's own time; with more threads, the CPU time of all of them).
 """
 from __future__ import annotations
 
@@ -32,7 +35,10 @@ def main() -> None:
     parser.add_argument("--stage", type=int, choices=(1, 2), default=1)
     parser.add_argument("--updates", type=int, default=60, help="updates of each, alternated")
     parser.add_argument("--images", choices=IMAGES, default="random", help="as in train_throughput.py")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="time updates by the wall clock or by this process's CPU time (shared machines)")
     args = parser.parse_args()
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
     cfg = config_from_args(args)
     torch.set_num_threads(max(1, cfg.threads or 1))
     runs = {"maic": maic_update(cfg, args.stage, images=args.images), "plain": plain_update(cfg, args.stage, args.images)}
@@ -42,15 +48,15 @@ def main() -> None:
     ms: dict[str, list[float]] = {name: [] for name in runs}
     for _ in range(args.updates):
         for name, update in runs.items():
-            t = time.perf_counter()
+            t = clock()
             update()
-            ms[name].append((time.perf_counter() - t) * 1e3)
+            ms[name].append((clock() - t) * 1e3)
     med = {name: statistics.median(v) for name, v in ms.items()}
     p20 = {name: quantile(v, 0.2) for name, v in ms.items()}
     print(json.dumps({
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "horizon": cfg.horizon, "rollouts": cfg.rollouts,
         "batch_size": cfg.batch_size, "threads": torch.get_num_threads(), "policy_trains": cfg.policy_trains, "compile": cfg.compile,
-        "images": args.images, "updates": args.updates, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "images": args.images, "updates": args.updates, "clock": args.clock, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "maic_ms_median": round(med["maic"], 2), "plain_ms_median": round(med["plain"], 2),
         "maic_ms_p20": round(p20["maic"], 2), "plain_ms_p20": round(p20["plain"], 2),
         "speedup_over_plain_median": round(med["plain"] / med["maic"], 3),

@@ -26,6 +26,9 @@ def test_paired_updates_times_maic_and_plain_alternately():
     assert row["stage"] == 2 and row["updates"] == 3 and row["rollouts"] == 2
     assert row["maic_ms_median"] > 0 and row["plain_ms_median"] > 0
     assert row["speedup_over_plain_median"] == pytest.approx(row["plain_ms_median"] / row["maic_ms_median"], rel=0.01)
+    assert row["clock"] == "wall"
+    cpu = _run("paired_updates.py", "--stage", "2", "--policy-trains", "all", "--updates", "2", "--clock", "cpu")
+    assert cpu["clock"] == "cpu" and cpu["policy_trains"] == "all" and cpu["maic_ms_median"] > 0
 
 
 def test_train_throughput_reports_the_run_it_measured():
