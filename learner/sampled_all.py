@@ -36,9 +36,7 @@ class _Table(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, _):
-        grads = ctx.table.backward()
-        ctx.table = None
-        return (None, *grads)
+        return (None, *ctx.table.backward())
 
 
 class _Rows(torch.autograd.Function):
@@ -107,9 +105,10 @@ class LazyPercepts:
     def backward(self) -> tuple[torch.Tensor | None, ...]:
         if self.grad is None or not self.params:
             return (None,) * len(self.params)
+        grad, self.grad = self.grad, None  # a second backward (retain_graph) adds up its own gradient
         with torch.enable_grad():
             values = self.perceive(torch.cat(self.keys))
-            return torch.autograd.grad(values, self.params, self.grad, allow_unused=True)
+            return torch.autograd.grad(values, self.params, grad, allow_unused=True)
 
 
 def applies(policy: str, trains: bool, record_messages: bool) -> bool:
@@ -165,5 +164,6 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
         seen.append(pose)
         taken.append(a)
     q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
+    percepts.anchor = None  # the gathers hold it; the table must not (a cycle through autograd's graph)
     actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
     return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), torch.stack(seen).view(T, B, R, N, 2)

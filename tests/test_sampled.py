@@ -144,3 +144,40 @@ def test_mixer_equals_mix_messages(spec, n):
     if spec in ("complete", "directed-ring") and (spec != "complete" or n == 2):
         assert torch.equal(got, want)  # one in-neighbour of weight 1: the very same values
 
+
+
+def test_policy_trains_all_backward_twice_and_frees_its_tables(monkeypatch):
+    """retain_graph: a second backward gives the same gradients; and once the graph is dropped the
+    percept tables are freed (they sit beside autograd's graph, so a reference cycle would leak them)."""
+    import gc
+    import weakref
+
+    from learner.sampled_all import LazyPercepts
+
+    made = []
+    init = LazyPercepts.__init__
+
+    def recording_init(self, *args):
+        init(self, *args)
+        made.append(weakref.ref(self))
+
+    monkeypatch.setattr(LazyPercepts, "__init__", recording_init)
+
+    net = _net()
+    net.requires_grad_(True)
+    g = torch.Generator().manual_seed(5)
+    images, labels = torch.rand(2, MODEL.channels, H, W, generator=g), torch.randint(0, 6, (2,), generator=g)
+    poses0 = world.initial_poses("inner", 6, 2, H, W, 4, g).view(2, 3, 2, 2)
+    ro = rollout(net, images, poses0, load_graph("complete", 2).mix_matrix(), WorldConfig(window=4, horizon=4), "sample",
+                 noise=torch.rand(3, 2, 3, 2, generator=g))
+    loss = generalized_pg_loss(ro.log_prob, reward(ro.q_bar, labels, "l2"))
+    grads = []
+    for retain in (True, False):
+        net.zero_grad(set_to_none=True)
+        loss.backward(retain_graph=retain)
+        grads.append([p.grad.clone() for p in net.parameters_of(PERCEPTION_MODULES)])
+    assert all(torch.allclose(a, b) for a, b in zip(*grads)) and any(a.abs().sum() > 0 for a in grads[0])
+    assert len(made) == 1 and made[0]() is not None
+    del ro, loss
+    gc.collect()
+    assert made[0]() is None
