@@ -22,6 +22,8 @@ from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
 from bus import wire
+from learner import sampled
+from learner import sampled_all
 
 POLICIES = wire.POLICIES + ("replay",)  # the behaviour policies, and the learner's replay of recorded moves
 
@@ -220,13 +222,17 @@ def rollout(
     record_messages: bool = False,
     noise: torch.Tensor | None = None,
     compile: bool = False,
+    fast: bool = True,
 ) -> Rollout:
     """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N).
 
     `actions` are the recorded moves (replay) or, for "uniform", moves drawn beforehand (else drawn
     here); `noise` (T−1, B, R, N) uniforms make "sample" invert π's CDF (agents/step.choose).
     `compile` (--compile) runs the T steps of the known-pose policies (uniform, replay) through
-    torch.compile: the same operations, fused (tests/test_compile.py checks it against eager)."""
+    torch.compile: the same operations, fused (tests/test_compile.py checks it against eager). The paper's
+    stage 2 (sampled moves, only the decision modules training) runs in learner/sampled.py's two passes, and
+    with every module training (--policy-trains all) in learner/sampled_all.py; `fast=False` keeps both on
+    the per-step path, which tests/test_sampled.py compares them with."""
     # long because: the checks, the known poses' perception and both ways into _time_loop (known moves, or
     # moves drawn step by step) read best side by side: they must give the same episodes (tests/test_step.py)
     if policy not in POLICIES:
@@ -240,6 +246,12 @@ def rollout(
     pose = poses0.reshape(rows, 2)
 
     trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
+    if fast and sampled.applies(net, policy, trains, record_messages):
+        q, log_prob, taken_moves, seen_poses = sampled.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
+        return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
+    if fast and sampled_all.applies(policy, trains, record_messages):
+        q, log_prob, taken_moves, seen_poses = sampled_all.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
+        return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
     # step 0 of rollouts that start alike is computed once per image

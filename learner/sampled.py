@@ -1,0 +1,271 @@
+"""The paper's stage 2 (the decision LSTM and the policy train, moves sampled from π) in two passes.
+
+Only the decision chain can carry a gradient there, and the policy's sampled moves make the
+episode run step by step. So:
+
+  pass A  the episode under torch.no_grad(): every step's perception, both cells (their gate
+          arithmetic fused: one sigmoid over all four gates, tanh as 2σ(2x) − 1), the policy and
+          the draws; it records what the decision cell's backward needs (its inputs [b, λ] and d̄,
+          its gates, cell states and outputs);
+  pass B  the decision chain as one autograd node (_DecisionChain: its forward is pass A's record,
+          its backward a hand-written backpropagation through time whose weight gradients are one
+          matmul each over all steps), and the policy on all T−1 steps' rows in one batch.
+
+No graph is recorded step by step, and nothing that cannot train is differentiated. The result
+is rollout(policy="sample")'s: the same episodes, log p and q, and the same gradients
+(tests/test_sampled.py checks them against the per-step autograd path).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from agents import step as agent_step
+from agents import world
+from agents.config import WorldConfig
+from agents.net import AgentNet, GatedCell
+
+def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> bool:
+    """Whether learner.rollout.rollout takes this path: sampled moves, a gradient wanted, and only the
+    decision modules train (`trains`: agents/step.perception_trains)."""
+    return (policy == "sample" and torch.is_grad_enabled() and not trains and not record_messages
+            and any(p.requires_grad for p in net.parameters_of(("decision", "policy"))))
+
+
+def fused_cell(cell: GatedCell, gates: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor,
+               out: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
+    """GatedCell.forward without autograd, its gate arithmetic fused: (h', c', gates, tanh c').
+
+    `gates` (rows, 4n) holds the percept projection and is overwritten in place with the activated
+    gates (i, f, o, g). One sigmoid covers the four, g's pre-activation doubled first so that
+    tanh(x) = 2σ(2x) − 1 (doubling is exact; eager tanh costs 2-3x a sigmoid here). `out`: buffers
+    for (c', tanh c', h')."""
+    n = h.shape[1]
+    gates.addmm_(torch.cat([dbar, h], dim=1), cell.recurrent_weight.t())
+    gates[:, 3 * n:].mul_(2)
+    gates.sigmoid_()
+    g = gates[:, 3 * n:].mul_(2).sub_(1)
+    c_new, tc, h_new = out if out is not None else (torch.empty_like(c) for _ in range(3))
+    torch.mul(gates[:, n:2 * n], c, out=c_new).addcmul_(gates[:, :n], g)
+    torch.mul(c_new, 2, out=tc).sigmoid_().mul_(2).sub_(1)
+    torch.mul(gates[:, 2 * n:3 * n], tc, out=h_new)
+    return h_new, c_new, gates, tc
+
+
+def backward_factors(gates: torch.Tensor, c_prev: torch.Tensor, tc: torch.Tensor, right: torch.Tensor, o_dtc: torch.Tensor):
+    """What one decision step's backward multiplies by, computed in pass A while its tensors are hot:
+    d gates = [dc, dc, dh, dc] ⊙ right, right = [g·σ'(i), c(t−1)·σ'(f), tanh c·σ'(o), i·tanh'(g)],
+    and dc(t) gets dh(t) ⊙ o_dtc, o_dtc = o·(1 − tanh² c); σ'(s) = s(1 − s), tanh'(g) = 1 − g²."""
+    n = tc.shape[1]
+    i, o, g = gates[:, :n], gates[:, 2 * n:3 * n], gates[:, 3 * n:]
+    slope = torch.addcmul(gates[:, :3 * n], gates[:, :3 * n], gates[:, :3 * n], value=-1)
+    torch.mul(slope[:, :n], g, out=right[:, :n])
+    torch.mul(slope[:, n:2 * n], c_prev, out=right[:, n:2 * n])
+    torch.mul(slope[:, 2 * n:], tc, out=right[:, 2 * n:3 * n])
+    torch.addcmul(i, i * g, g, value=-1, out=right[:, 3 * n:])
+    torch.addcmul(o, o * tc, tc, value=-1, out=o_dtc)
+
+
+class _DecisionChain(torch.autograd.Function):
+    """The decision LSTM's outputs hd (T', rows, n) over inputs known after pass A, as one node.
+
+    forward returns pass A's recorded hd; backward runs BPTT with the factors pass A recorded
+    (backward_factors; the forget gate f from the activated gates), then each weight's gradient is
+    one matmul over all T' steps. The [b, λ] input of step t's rows is row slot[t] of `b_lam`
+    (one row per distinct window)."""
+
+    @staticmethod
+    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, slot, dbar, gates, right, o_dtc, hd):
+        ctx.save_for_backward(recurrent_weight, b_lam, slot, dbar, gates, right, o_dtc, hd)
+        return hd.clone()
+
+    @staticmethod
+    def backward(ctx, d_hd):
+        recurrent_weight, b_lam, slot, dbar, gates, right, o_dtc, hd = ctx.saved_tensors
+        steps, rows, n = hd.shape
+        w_h = recurrent_weight[:, n:]  # acts on the previous hd
+        f = gates[..., n:2 * n]
+        d_gates = torch.empty_like(gates)
+        dh = d_hd[-1]
+        dc = dh * o_dtc[-1]
+        for t in reversed(range(steps)):
+            if t < steps - 1:
+                dh = torch.addmm(d_hd[t], d_gates[t + 1], w_h)
+                dc = torch.addcmul(dc * f[t + 1], dh, o_dtc[t])
+            dg = d_gates[t]
+            torch.mul(right[t].view(rows, 4, n), dc[:, None], out=dg.view(rows, 4, n))
+            torch.mul(right[t][:, 2 * n:3 * n], dh, out=dg[:, 2 * n:3 * n])
+        flat = d_gates.view(steps * rows, 4 * n)
+        per_window = flat.new_zeros(len(b_lam), 4 * n).index_add_(0, slot.reshape(-1), flat)
+        d_percept = per_window.t() @ b_lam
+        d_h = d_gates[1:].reshape(-1, 4 * n).t() @ hd[:-1].reshape(-1, n) if steps > 1 else torch.zeros_like(w_h)
+        d_recurrent = torch.cat([flat.t() @ dbar.view(steps * rows, n), d_h], dim=1)
+        return d_percept, d_recurrent, flat.sum(0), None, None, None, None, None, None, None
+
+
+def mixer(mix: torch.Tensor):
+    """agents/step.mix_messages as a lookup: d̄ of local agent l is Σ_k mix[l, k]·decoded[k] over its
+    in-neighbours k, so for rows (G, L) it gathers them instead of permuting the inbox for a matmul;
+    with one in-neighbour each of weight 1 (a directed ring, two agents on a complete graph) it is
+    one gather, exactly the matmul's values."""
+    L, K = mix.shape
+    ins = [row.nonzero().flatten().tolist() for row in mix]
+    width = max(1, max(len(k) for k in ins))
+    index = torch.tensor([k + [0] * (width - len(k)) for k in ins], dtype=torch.long, device=mix.device)  # (L, width)
+    weight = torch.stack([torch.cat([mix[l, k], mix.new_zeros(width - len(k))]) if k else mix.new_zeros(width)
+                          for l, k in enumerate(ins)])
+    single = width == 1 and all(len(k) == 1 for k in ins) and bool((weight == 1).all())
+
+    def apply(net: AgentNet, inbox: torch.Tensor) -> torch.Tensor:
+        decoded = net.decoder(inbox)  # (G, K, n)
+        if single:
+            return decoded[:, index[:, 0]].reshape(-1, decoded.shape[-1])
+        return (decoded[:, index] * weight[None, :, :, None]).sum(2).reshape(-1, decoded.shape[-1])
+
+    return apply
+
+
+class Percepts:
+    """Perception without autograd, once per distinct (image, pose) of an episode batch: a window
+    seen at an earlier step (by any rollout of the image) is looked up, not perceived again.
+
+    Poses are kept as position indices y·W' + x (W' = W − f + 1), so that a window, its pose
+    embedding λ and a move are each one lookup in a table made once per batch (all windows of the
+    images, λ of every position, every position's four moves). Called with a step's keys
+    (image · P + position), returns their slots: [b, λ] of slot s is b_lam[s], the belief and
+    decision cells' percept projections pre[0][s] and pre[1][s]."""
+
+    def __init__(self, net: AgentNet, images: torch.Tensor, window: int, stride: int, capacity: int):
+        self.net = net
+        B, _, H, W = images.shape
+        n, device, f = net.cfg.hidden, images.device, window
+        self.wide = W - f + 1
+        self.positions = (H - f + 1) * self.wide
+        yx = torch.stack(torch.meshgrid(torch.arange(H - f + 1, device=device), torch.arange(self.wide, device=device),
+                                        indexing="ij"), dim=2).view(-1, 2)  # the pose of each position
+        # every f×f window of every image as a view (B, H', W', C, f, f): what world.observe cuts out
+        self.windows = images.unfold(2, f, 1).unfold(3, f, 1).permute(0, 2, 3, 1, 4, 5)
+        self.lam = net.pose(world.normalise_pose(yx, H, W, f))  # λ of every position
+        moved = world.move(yx.repeat_interleave(4, dim=0), torch.arange(4, device=device).repeat(self.positions), stride, H, W, f)
+        self.next = (moved[:, 0] * self.wide + moved[:, 1]).view(self.positions, 4)  # position after each action
+        self.slot = torch.full((B * self.positions,), -1, dtype=torch.long, device=device)
+        self.table = torch.empty(capacity, 2 * n, device=device)  # [b, λ] per slot
+        self.pre = [torch.empty(capacity, 4 * n, device=device) for _ in range(2)]  # belief, decision projections
+        self.size = 0
+
+    @property
+    def b_lam(self) -> torch.Tensor:
+        return self.table[: self.size]
+
+    def position(self, pose: torch.Tensor) -> torch.Tensor:
+        return pose[:, 0] * self.wide + pose[:, 1]
+
+    def pose(self, position: torch.Tensor) -> torch.Tensor:
+        return torch.stack([position // self.wide, position % self.wide], dim=-1)
+
+    def __call__(self, key: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        slot = self.slot[key]
+        new = slot < 0
+        if new.any():
+            fresh = torch.unique(key[new])
+            rows = slice(self.size, self.size + len(fresh))
+            b_lam = self.table[rows]
+            image, position = fresh // self.positions, fresh % self.positions
+            obs = self.windows[image, position // self.wide, position % self.wide]
+            torch.cat([net.features(obs), self.lam[position]], dim=1, out=b_lam)
+            for cell, pre in zip((net.belief, net.decision), self.pre):
+                torch.addmm(cell.bias, b_lam, cell.percept_weight.t(), out=pre[rows])
+            self.slot[fresh] = torch.arange(rows.start, rows.stop, device=key.device)
+            self.size = rows.stop
+            slot = self.slot[key]
+        return slot
+
+
+def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
+           generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
+    """Pass A: the sampled episodes without autograd. (q (B, R, N, M), actions (T−1, rows), poses
+    (T, B, R, N, 2), what the decision chain's backward needs: a dict of (T−1, rows, ·) records and
+    the Percepts)."""
+    # long because: the step loop and what it records for pass B read best in one piece
+    B, R, N, _ = poses0.shape
+    T, f = cfg.horizon, cfg.window
+    rows, G, n = B * R * N, B * R, net.cfg.hidden
+    device = images.device
+    # step 0 of rollouts that start alike (same window, zero state and inbox) is computed once per image
+    shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))
+    steps = max(T - 1, 0)  # decision steps: the last observation is not followed by a move
+    rec = {k: torch.empty(steps, rows, w, device=device)
+           for k, w in (("dbar", n), ("gates", 4 * n), ("right", 4 * n), ("o_dtc", n), ("hd", n))}
+    rec["slot"] = torch.empty(steps, rows, dtype=torch.long, device=device)
+    with torch.no_grad():
+        perceive = Percepts(net, images, f, cfg.move, T * rows)
+        offset = torch.arange(B, device=device).repeat_interleave(R * N) * perceive.positions  # image · P per row
+        position = perceive.position(poses0.reshape(rows, 2))
+        positions, taken = [position], []
+        h = c = hd = cd = torch.zeros(rows, n, device=device)
+        inbox = agent_step.zero_inbox(G, N, net.cfg.message, device)
+        mix_messages = mixer(mix)
+        for t in range(T):
+            last = t == T - 1
+            if t == 0 and shared:
+                first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
+                slot = perceive(offset[first] + position[first])
+                dbar = mix_messages(net, inbox[::R])
+                zero = h[: B * N]
+                h, c, _, _ = fused_cell(net.belief, perceive.pre[0][slot], dbar, zero, zero)
+                step0 = fused_cell(net.decision, perceive.pre[1][slot], dbar, zero, zero) if not last else None
+                if step0 is not None:
+                    right, o_dtc = torch.empty_like(step0[2]), torch.empty_like(zero)
+                    backward_factors(step0[2], zero, step0[3], right, o_dtc)
+
+                def widen(x, into=None):  # (B·N, ·) -> (rows, ·): the R rollouts of each image
+                    wide = x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1])
+                    return wide.reshape(rows, -1) if into is None else into.view(B, R, N, -1).copy_(wide).view(rows, -1)
+
+                h, c = widen(h), widen(c)
+                if step0 is not None:
+                    hd, cd = widen(step0[0], rec["hd"][0]), widen(step0[1])
+                    for x, k in ((step0[2], "gates"), (right, "right"), (o_dtc, "o_dtc"), (dbar, "dbar")):
+                        widen(x, rec[k][0])
+                    rec["slot"][0] = widen(slot[:, None]).view(rows)
+            else:
+                slot = perceive(offset + position)
+                dbar = mix_messages(net, inbox)
+                h, c, _, _ = fused_cell(net.belief, perceive.pre[0].index_select(0, slot), dbar, h, c)
+                if not last:
+                    rec["dbar"][t] = dbar
+                    torch.index_select(perceive.pre[1], 0, slot, out=rec["gates"][t])
+                    rec["slot"][t] = slot
+                    c_prev = cd
+                    hd, cd, gates, tc = fused_cell(net.decision, rec["gates"][t], dbar, hd, cd,
+                                                   out=(torch.empty_like(cd), torch.empty_like(cd), rec["hd"][t]))
+                    backward_factors(gates, c_prev, tc, rec["right"][t], rec["o_dtc"][t])
+            if last:
+                break
+            if communicate:
+                inbox = net.message(h).view(G, N, -1)
+            a, _ = agent_step.choose(net.policy(hd), "sample", generator, None,
+                                     noise[t].reshape(rows) if noise is not None else None)
+            position = perceive.next[position, a]
+            positions.append(position)
+            taken.append(a)
+        q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
+    actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
+    return q, actions, perceive.pose(torch.stack(positions)).view(T, B, R, N, 2), rec, perceive
+
+
+def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
+            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
+    """learner.rollout.rollout(policy="sample") for the paper's stage 2: (q, log p (B, R), actions, poses)."""
+    B, R, N, _ = poses0.shape
+    T, rows, n = cfg.horizon, B * R * N, net.cfg.hidden
+    q, actions, poses, rec, perceive = pass_a(net, images, poses0, mix, cfg, generator, communicate, noise)
+    log_prob = torch.zeros(rows, device=images.device)
+    if len(actions):
+        cell = net.decision
+        hds = _DecisionChain.apply(cell.percept_weight, cell.recurrent_weight, cell.bias, perceive.b_lam, rec["slot"],
+                                   rec["dbar"], rec["gates"], rec["right"], rec["o_dtc"], rec["hd"])
+        logp = torch.log_softmax(net.policy(hds.view(-1, n)), dim=1).gather(1, actions.view(-1, 1))
+        log_prob = logp.view(T - 1, rows).sum(0)
+    return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), poses
