@@ -58,7 +58,7 @@ def run_episodes(
     policy = ep["policy"]
     decide = policy != "uniform"
     communicate = ep["communicate"] and K > 0
-    gen = torch.Generator().manual_seed(agent_seed(ep["seed"], ep["batch"], agent))
+    gen = torch.Generator().manual_seed(agent_seed(ep["seed"], ep["slot"], agent))
     image_index = torch.arange(B).repeat_interleave(R)
     pose = poses0[:, :, agent].reshape(G, 2)
     uniform = agent_step.uniform_moves(T - 1, (G,), net.cfg.actions, gen) if not decide else None

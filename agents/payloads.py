@@ -30,8 +30,8 @@ def check_episodes(ep: dict, n: int, cfg: ModelConfig | None = None) -> None:
     f = ep["window"]
     if not 1 <= f <= min(H, W) or not 1 <= ep["horizon"] <= MAX_HORIZON or not 0 <= ep["stride"] <= max(H, W):
         raise WireError(f"window {f}, stride {ep['stride']}, horizon {ep['horizon']} do not fit {H}x{W} images")
-    if not ep["tol"] > 0 or not 1 <= ep["max_rounds"] <= MAX_ROUNDS or ep["version"] < 0:
-        raise WireError(f"tol {ep['tol']}, max_rounds {ep['max_rounds']}, version {ep['version']}")
+    if not ep["tol"] > 0 or not 1 <= ep["max_rounds"] <= MAX_ROUNDS or ep["version"] < 0 or ep["slot"] < 0:
+        raise WireError(f"tol {ep['tol']}, max_rounds {ep['max_rounds']}, version {ep['version']}, slot {ep['slot']}")
     if bool((poses0 < 0).any()) or bool((poses0[..., 0] > H - f).any()) or bool((poses0[..., 1] > W - f).any()):
         raise WireError("initial poses outside the image")
     if bool((ids < 0).any()) or not bool(torch.isfinite(images).all()):

@@ -21,9 +21,13 @@ def epoch_seed(seed: int, epoch: int) -> int:
     return seed * EPOCH_PRIME + epoch
 
 
-def agent_seed(seed: int, batch: int, agent: int) -> int:
-    """Agent `agent`'s action draws in episode batch `batch` of a swarm run seeded `seed` (agents/episode.py)."""
-    return (seed * EPOCH_PRIME + batch * ORDER_PRIME + agent) % (2**63)
+def agent_seed(seed: int, slot: int, agent: int) -> int:
+    """Agent `agent`'s action draws in the episode batch at `slot` of a swarm run seeded `seed` (agents/episode.py).
+
+    The slot is the batch's place in the schedule (the k-th training batch of the run, or the k-th batch
+    of an evaluation), not the world's batch id: a batch run again after a fault (a new id) draws the
+    very same moves, so its update is the one an undisturbed run makes."""
+    return (seed * EPOCH_PRIME + slot * ORDER_PRIME + agent) % (2**63)
 
 
 def eval_pose_seed(seed: int) -> int:

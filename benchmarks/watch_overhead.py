@@ -38,7 +38,7 @@ def payload_sizes(trace: int) -> dict[str, int]:
 
     B, N, M = 64, 2, 10
     images = torch.rand(B, 1, 28, 28)
-    ep = wire.encode("episodes", "r", 0, batch=0, epoch=0, stage=0, mode="eval", policy="greedy", version=0, seed=0,
+    ep = wire.encode("episodes", "r", 0, batch=0, slot=0, epoch_end=False, epoch=0, stage=0, mode="eval", policy="greedy", version=0, seed=0,
                      communicate=True, window=4, stride=0, horizon=7, tol=1e-6, max_rounds=100,
                      image_ids=torch.arange(B), images=images, poses0=torch.zeros(B, 1, N, 2, dtype=torch.long))
     k = trace
@@ -68,7 +68,7 @@ def step_loop_cost(trace: int, batches: int = 200) -> dict[str, float]:
     torch.set_num_threads(1)
     net, _ = load_model(resolve_model("mnist-f4t7"))
     g = torch.Generator().manual_seed(0)
-    ep = {"batch": 0, "mode": "eval", "policy": "greedy", "seed": 0, "communicate": True, "window": 4, "stride": 0,
+    ep = {"batch": 0, "slot": 0, "mode": "eval", "policy": "greedy", "seed": 0, "communicate": True, "window": 4, "stride": 0,
           "horizon": 7, "image_ids": torch.arange(64), "images": torch.rand(64, 1, 28, 28, generator=g),
           "poses0": torch.randint(0, 24, (64, 1, 2, 2), generator=g)}
     inbox = torch.zeros(64, 1, net.cfg.message)

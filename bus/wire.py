@@ -116,8 +116,8 @@ class Kind:
 
 
 KINDS: dict[str, Kind] = {
-    "episodes": Kind(3, {
-        "batch": int, "epoch": int, "stage": int, "mode": Choice(MODES), "policy": Choice(POLICIES),
+    "episodes": Kind(4, {
+        "batch": int, "slot": int, "epoch_end": bool, "epoch": int, "stage": int, "mode": Choice(MODES), "policy": Choice(POLICIES),
         "version": int, "seed": int, "communicate": bool,
         "window": int, "stride": int, "horizon": int, "consensus": Choice(CONSENSUS), "tol": float, "max_rounds": int,
         "image_ids": Tensor(I64, 1), "images": Tensor(F32, 4), "poses0": Tensor(I64, 4),

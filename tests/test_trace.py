@@ -16,7 +16,7 @@ MODEL = ModelConfig(window=4, channels=1, image_height=12, image_width=12, hidde
 
 def batch(policy: str, B: int = 3, R: int = 2, N: int = 2, T: int = 5) -> dict:
     g = torch.Generator().manual_seed(1)
-    return {"batch": 7, "epoch": 0, "stage": 2, "mode": "train", "policy": policy, "version": 0, "seed": 3,
+    return {"batch": 7, "slot": 5, "epoch_end": False, "epoch": 0, "stage": 2, "mode": "train", "policy": policy, "version": 0, "seed": 3,
             "communicate": True, "window": 4, "stride": 0, "horizon": T, "tol": 1e-6, "max_rounds": 100,
             "image_ids": torch.arange(10, 10 + B), "images": torch.rand(B, 1, 12, 12, generator=g),
             "poses0": torch.randint(0, 9, (B, R, N, 2), generator=g)}

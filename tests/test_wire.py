@@ -23,8 +23,9 @@ def fields(kind: str) -> dict:
     """A valid payload of every kind (shapes as a 2-image, 3-rollout, 2-agent batch would have)."""
     G = 6
     return {
-        "episodes": dict(batch=3, epoch=1, stage=2, mode="train", policy="sample", version=7, seed=0, communicate=True,
-                         window=4, stride=0, horizon=7, consensus="exact", tol=1e-6, max_rounds=100, image_ids=t(2, dtype=torch.long),
+        "episodes": dict(batch=3, slot=2, epoch_end=False, epoch=1, stage=2, mode="train", policy="sample", version=7, seed=0,
+                         communicate=True, window=4, stride=0, horizon=7, consensus="exact", tol=1e-6, max_rounds=100,
+                         image_ids=t(2, dtype=torch.long),
                          images=t(2, 1, 28, 28), poses0=t(2, 3, 2, 2, dtype=torch.long)),
         "msg": dict(batch=3, step=0, message=t(G, 12)),
         "consensus": dict(batch=3, round=4, sigma_y=t(G, 10, dtype=torch.float64), sigma_z=torch.tensor(1.5, dtype=torch.float64),
