@@ -1,8 +1,10 @@
 """Checkpoints: one torch.save file of tensors and plain data, read back with weights_only=True.
 
 Nothing is unpickled blindly: torch.load(weights_only=True) refuses anything but tensors,
-containers and primitives. Writes are atomic (temporary file, then rename), so an interrupted
-run never leaves a half-written checkpoint behind.
+containers and primitives. Writes are atomic and durable: a temporary file, fsynced, renamed over
+the old one, the folder fsynced; so a process killed mid-save (or a power cut) leaves the previous
+checkpoint in place, never a truncated one under the real name. With `keep_previous` the one it
+replaces stays as `<name>.prev.pt`, which `load_latest` falls back to when the newest does not load.
 """
 from __future__ import annotations
 
@@ -24,13 +26,51 @@ class CheckpointError(RuntimeError):
     pass
 
 
-def save(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
+def previous(path: str | os.PathLike) -> Path:
+    """Where `save(path, ..., keep_previous=True)` keeps the checkpoint it replaced: last.pt -> last.prev.pt."""
+    path = Path(path)
+    return path.with_name(path.stem + ".prev" + path.suffix)
+
+
+def sync_folder(folder: str | os.PathLike) -> None:
+    """fsync a folder, so that the renames in it survive a power cut."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save(path: str | os.PathLike, payload: dict[str, Any], keep_previous: bool = False) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"format": FORMAT, "version": VERSION, **payload}, tmp)
+    with open(tmp, "wb") as fh:
+        torch.save({"format": FORMAT, "version": VERSION, **payload}, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    if keep_previous and path.is_file():
+        os.replace(path, previous(path))  # (killed right here: no `path`, and load_latest takes the previous one)
     os.replace(tmp, path)
+    sync_folder(path.parent)
     return path
+
+
+def load_latest(path: str | os.PathLike) -> tuple[Path, dict[str, Any], str]:
+    """The newest checkpoint of `path` that loads: `path` itself, else the previous one that `save`
+    kept (`<name>.prev.pt`); (the file read, its contents, a note saying why the newest was passed over,
+    '' if it was not). CheckpointError when neither loads, naming both."""
+    path = Path(path)
+    try:
+        return path, load(path), ""
+    except CheckpointError as newest:
+        prev = previous(path)
+        if not prev.is_file():
+            raise
+        try:
+            return prev, load(prev), f"{newest}; using the previous checkpoint {prev}"
+        except CheckpointError as older:
+            raise CheckpointError(f"{newest}; and {older}") from None
 
 
 def load(path: str | os.PathLike) -> dict[str, Any]:
