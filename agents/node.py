@@ -11,7 +11,9 @@ Per episode batch (docs/WIRE.md has the protocol and every payload):
      consensus driver of agents/agreement.py, which this node owns and serves as its port; the class of each episode is argmax of (max + min)/2 of the max/min
      consensus, which every agent holds bit for bit when the stopping rule fires;
   4. publish the classes to the world and, when training, the trajectory to the learner.
-Weights change only between batches: the batch names the version, the agent switches before it.
+Weights change only between batches: the batch names the version, the agent switches before it
+(exactly that version at --staleness 0; the weights of a learner that died are forgotten, since a
+restarted learner goes back to its checkpoint's version and makes those versions again).
 A batch the world aborts is dropped; a timeout or a batch that does not fit is reported to the
 world in the result's `error`. Nothing that arrives on the bus can crash the process, and a
 payload is checked whole on arrival (agents/payloads.py), so a malformed one, or one of an older
@@ -70,6 +72,7 @@ class AgentNode(BusNode):
         self._lock = threading.Lock()
         self._high = -1  # the highest batch id taken into the mailbox: anything not above it is old (or replayed)
         self._newest_weights = -1
+        self._weights_gone = False  # the learner died: the weights loaded are of versions it will make again
         self._check_weights = WeightsCheck()
         self.consumed = -1  # the last step of the running batch whose messages were taken
         self.heard: dict[int, float] = {}  # when each in-neighbour was last heard from in this batch
@@ -102,6 +105,10 @@ class AgentNode(BusNode):
             with self._lock:
                 self._high, self._expect = -1, None
             self.agreement.reset()
+        if who == ("learner", 0) and not alive:  # its versions beyond its checkpoint died with it
+            with self._lock:
+                self._newest_weights, self._weights_gone = -1, True
+            self.box.discard(lambda k: k[0] == "weights")
         super().on_alive(who, alive)
 
     def _on_control(self, msg: dict) -> None:
@@ -300,12 +307,14 @@ class AgentNode(BusNode):
     # --------------------------------------------------------------------------- the weights
 
     def _switch_weights(self, version: int, batch: int) -> None:
-        """Load weights `version` (or a newer one if that was superseded) before the batch starts."""
-        if self.version == version and self.net is not None:
+        """Load weights `version` before the batch starts: exactly that one at --staleness 0 (on-policy), else
+        a newer one if that was superseded."""
+        if self.version == version and self.net is not None and not self._weights_gone:
             return
+        newer = self.swarm.staleness > 0
 
         def ready(items):
-            have = [k[1] for k in items if k[0] == "weights" and k[1] >= version]
+            have = [k[1] for k in items if k[0] == "weights" and (k[1] >= version if newer else k[1] == version)]
             return items[("weights", version if version in have else max(have))] if have else None
 
         def seen() -> str:
@@ -327,7 +336,7 @@ class AgentNode(BusNode):
             raise BatchError(f"weights version {msg['version']} do not fit the network: {exc}") from None
         net.eval()
         first = self.version is None
-        self.net, self.version = net, msg["version"]
+        self.net, self.version, self._weights_gone = net, msg["version"], False
         (log.info if first else log.debug)("agent %d: weights version %d", self.i, self.version)
 
     def _inbox(self, b: int, t: int, rows: int, n_m: int) -> torch.Tensor:

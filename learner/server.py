@@ -7,15 +7,21 @@ same batched network (learner/replay.py), steps the core trainer's optimizer (Ad
 stage's modules, learner/train.make_optimizer), and publishes weights version v+1 and a status
 that acknowledges b and reports the replay check (recorded vs replayed log-probs, staleness).
 
-Versions only rise: the learner checkpoints (learner/checkpoint.py, the core's format, so
-`maic eval` reads it) every `checkpoint_every` updates, before publishing; a restarted learner
-resumes from its last checkpoint with version saved + checkpoint_every, above anything it can have
-published before it died. Weights and status are also queryables, so a process that (re)joins asks
-for them instead of waiting for the next update. In evaluation it only serves a checkpoint's weights.
+Exactly once, in order: the weights version is the number of updates applied, and the batch of
+slot s (its place in the schedule, which the `episodes` payload names) is applied only at version s;
+a batch of an applied slot is a replay, dropped and counted, and one whose parts never all arrive is
+given up (the status says so, the version stays, and the world runs that slot again). The learner
+checkpoints (learner/checkpoint.py, the core's format, so `maic eval` reads it; fsynced, the
+previous one kept) every `checkpoint_every` updates and after each epoch's last batch, before
+publishing; a restarted learner resumes at its checkpoint's version, and the world re-runs the
+batches after it (learner/world_train.py). Weights and status are also queryables, so a process
+that (re)joins asks for them instead of waiting for the next update. In evaluation it only serves
+a checkpoint's weights.
 """
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -31,6 +37,7 @@ from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 from learner import checkpoint, metrics, replay
 from learner.config import TrainConfig
+from learner.journal import differs, identity
 from learner.schedule import stage_of
 from learner.tensorboard import open_writer
 from learner.train import make_optimizer, set_learning_rate
@@ -69,7 +76,9 @@ class LearnerNode(BusNode):
         self._worst_gap = 0.0  # the largest |recorded − replayed log p| among them
         self._worst_q_gap = 0.0  # the largest |recorded − replayed q_i| among them
         self._weights_bytes = b""
-        self._floor = -1  # the last batch applied or skipped by this process: older payloads are replays
+        self._floor = -1  # the last batch applied or given up by this process: older payloads are replays
+        self._stale: set[int] = set()  # batches whose episodes came for an applied slot: their other parts are replays too
+        self._saved = version  # the version of the newest checkpoint on disk
         self._status_bytes = b""
         self.tb = open_writer(train and cfg.tensorboard, self.out)  # --tensorboard: each update's row, as scalars
 
@@ -86,20 +95,25 @@ class LearnerNode(BusNode):
 
     @classmethod
     def resume(cls, path: Path, cfg: TrainConfig, swarm: SwarmConfig, graph: Graph) -> "LearnerNode":
-        """Continue from a checkpoint; the version jumps past anything published after it was written."""
-        data = checkpoint.load(path)
+        """Continue from the newest checkpoint at `path` that loads (else the previous one), at its version:
+        the updates after it are lost here, and the world runs their batches again."""
+        path, data, why = load_run(path, cfg)
+        if why:
+            log.warning("learner: %s", why)
         net = AgentNet(ModelConfig.from_dict(data["model_config"]))
         net.load_state_dict(data["model"])
         saved = int(data.get("weights_version", 0))
-        info = data.get("swarm", {})
-        version = saved + max(1, int(info.get("checkpoint_every", swarm.checkpoint_every)))
-        node = cls(cfg, swarm, graph, net, version=version, train=True, out=path.parent,
+        info = data["swarm"]
+        node = cls(cfg, swarm, graph, net, version=saved, train=True, out=path.parent,
                    last_batch=int(info.get("batch", -1)), optimizer_state=data.get("optimizer"),
                    stage=int(data.get("stage", stage_of(cfg, 0))),
-                   note=f"resumed from {path} (version {saved} saved, now {version})")
+                   note=f"resumed from {path} at version {saved} ({saved} updates applied)")
         node.epoch = int(info.get("epoch_index", 0))
         node.updates = int(info.get("updates", 0))
-        metrics.truncate(path.parent / UPDATES, node.last_batch, key="batch")  # updates after the checkpoint are lost
+        node._last.update({k: data["metrics"][k] for k in node._last if k in data.get("metrics", {})})
+        if "torch_rng" in data:  # (nothing here draws, but the checkpoint then holds what an undisturbed run's does)
+            torch.set_rng_state(data["torch_rng"])
+        metrics.truncate(path.parent / UPDATES, saved, key="version")  # the updates after the checkpoint are lost
         return node
 
     @classmethod
@@ -127,16 +141,23 @@ class LearnerNode(BusNode):
             self.box.put(("stop",), msg["reason"])
 
     def _not_old(self, msg: dict, what: str) -> None:
-        """Batches this learner applied or skipped are over: a payload of one is a replay (dropped, counted).
-
-        The mark is this process's own (a `--resume`d learner may face a new world counting from 0) and
-        goes back to -1 when the world's liveliness token goes (a restarted world counts from 0 too)."""
+        """Batches this learner applied or gave up are over: a payload of one is a replay (dropped, counted);
+        so are the parts of a batch whose episodes came for a slot already applied (even before a restart).
+        Batch ids rise across the world's restarts too (learner/journal.py), so the marks hold."""
         if msg["batch"] <= self._floor:
             raise wire.WireError(f"{what} of batch {msg['batch']}: batch {self._floor} is already applied here")
+        if msg["batch"] in self._stale:
+            raise wire.WireError(f"{what} of batch {msg['batch']}: its slot is already applied here")
 
     def _on_episodes(self, msg: dict) -> None:
         if msg["mode"] == "train":
             self._not_old(msg, "episodes")
+            if msg["slot"] < self.version:  # the version is the count of updates applied: slots 0..version−1
+                if len(self._stale) > 4096:
+                    self._stale.clear()
+                self._stale.add(msg["batch"])
+                raise wire.WireError(f"episodes of batch {msg['batch']}: slot {msg['slot']} is already applied here "
+                                     f"(version {self.version})")
             check_episodes(msg, self.n, self.net.cfg)
             if self.box.get(("ep", msg["batch"])) is not None:
                 raise wire.WireError(f"episodes of batch {msg['batch']} again")
@@ -160,8 +181,8 @@ class LearnerNode(BusNode):
             self.box.discard(lambda k: k[0] in PARTS and k[1] == b)
 
     def on_alive(self, who: tuple[str, int], alive: bool) -> None:
-        if who == ("world", 0) and not alive:
-            self._floor = -1
+        if who == ("world", 0) and not alive:  # a restarted world runs again whatever was in flight
+            self.box.discard(lambda k: k[0] in PARTS)
         if who[0] != "agent" or alive or self.box.get(("stop",)):
             return
         # the world fails the running batch (its outcome says so) and this learner drops that batch's parts then
@@ -197,41 +218,54 @@ class LearnerNode(BusNode):
             log.info("learner up: %s; weights version %d", self._note, self.version)
             self._broadcast(self._note)
             while True:
-                b = self._next_batch()
-                if b is not None:
-                    self._update(b)
+                job = self._next_batch()
+                if job is not None:
+                    self._update(*job)
         except Stop as stop:
             log.info("learner: stop (%s) after %d updates; weights version %d", stop, self.updates, self.version)
             if self.training:
                 log.info("learner: replay check: max |recorded - replayed log p| = %.3g, max |recorded - replayed q| = %.3g "
                          "over %d on-policy updates", self._worst_gap, self._worst_q_gap, self._checked)
-            if self.training and self.updates:
+            if self.training and self.updates and self._saved != self.version:
                 path = self.save(final=True)
                 log.info("learner: checkpoint %s", path)
+            elif self.training and self.updates:
+                log.info("learner: checkpoint %s (version %d)", self.out / "last.pt", self._saved)
             return 0
         finally:
             self.tb.close()
             self.close()
 
-    def _next_batch(self) -> int | None:
-        """The oldest batch the world finished whose episodes and N trajectories are all here."""
+    def _next_batch(self) -> tuple[int, dict, list[dict], dict] | None:
+        """The batch of the next slot (the one at this version) that the world finished and whose episodes
+        and N trajectories are all here, taken out of the mailbox whole: (batch, episodes, parts, outcome).
+        A finished batch of an applied slot is dropped; one still incomplete INCOMPLETE_GRACE s after
+        its outcome is given up (the world runs its slot again)."""
 
         def ready(items):
-            done = sorted(k[1] for k in items if k[0] == "ok")
-            for b in done:
-                if ("ep", b) in items and all(self._pick(items, b, i) for i in range(self.n)):
-                    return b
+            for b in sorted(k[1] for k in items if k[0] == "ok"):
+                ep = items.get(("ep", b))
+                if ep is not None and ep["slot"] < self.version:
+                    return ("old", b)
+                if ep is not None and ep["slot"] > self.version:
+                    continue  # later in the schedule: its turn comes
+                if ep is not None and all(self._pick(items, b, i) for i in range(self.n)):
+                    return ("apply", b, items.pop(("ep", b)), [items.pop(("took", b, i)) for i in range(self.n)],
+                            items.pop(("ok", b))[0])
                 if time.monotonic() - items[("ok", b)][1] > INCOMPLETE_GRACE:
-                    return -1 - b  # give up on b
+                    return ("give up", b)
             return None
 
-        b = self.wait(ready, 1.0)
-        if b is None:
+        job = self.wait(ready, 1.0)
+        if job is None:
             return None
-        if b < 0:
-            self._skip(-1 - b)
+        if job[0] == "old":
+            self._discard(job[1], "its slot is already applied")
             return None
-        return b
+        if job[0] == "give up":
+            self._give_up(job[1])
+            return None
+        return job[1:]
 
     def _pick(self, items: dict, b: int, i: int) -> bool:
         """Agent i's trajectory of batch b: the first candidate ("traj", a list) that fits the batch, kept
@@ -250,20 +284,29 @@ class LearnerNode(BusNode):
         items[("took", b, i)] = good
         return True
 
-    def _skip(self, b: int) -> None:
-        missing = ["episodes"] if self.box.get(("ep", b)) is None else []
-        missing += [f"agent {i}'s trajectory" for i in range(self.n)
-                    if self.box.get(("took", b, i)) is None and self.box.get(("traj", b, i)) is None]
-        note = f"batch {b} skipped: {', '.join(missing)} never arrived"
+    def _discard(self, b: int, why: str) -> None:
+        """Drop every part of batch b (trajectories counted), and mark b over."""
+        for key, late in self.box.take(lambda k: k[0] in PARTS and k[1] == b):
+            for _ in late if key[0] == "traj" else [late] if key[0] == "took" else ():
+                self.drops.drop("trajectory", f"agent {key[2]} batch {b}: {why}")
+        self._floor = max(self._floor, b)
+
+    def _give_up(self, b: int, why: str = "") -> None:
+        """Batch b cannot be applied: its parts go, the version stays, the status names b (the world
+        then runs this slot again)."""
+        if not why:
+            missing = ["episodes"] if self.box.get(("ep", b)) is None else []
+            missing += [f"agent {i}'s trajectory" for i in range(self.n)
+                        if self.box.get(("took", b, i)) is None and self.box.get(("traj", b, i)) is None]
+            why = f"{', '.join(missing)} never arrived"
+        note = f"batch {b} given up ({why}): slot {self.version} must run again"
         log.warning("learner: %s", note)
-        self.box.discard(lambda k: k[0] in PARTS and k[1] == b)
-        self.last_batch, self._floor = max(self.last_batch, b), max(self._floor, b)
+        self._discard(b, "given up")
+        self.last_batch = max(self.last_batch, b)
         self._broadcast(note)
 
-    def _update(self, b: int) -> None:
-        ep = self.box.pop(("ep", b))
-        parts = [self.box.pop(("took", b, i)) for i in range(self.n)]
-        outcome, _ = self.box.pop(("ok", b))
+    def _update(self, b: int, ep: dict, parts: list[dict], outcome: dict) -> None:
+        # long because: join, check, replay, step, record and checkpoint one batch, in the order that keeps it exactly once
         for key, late in self.box.take(lambda k: k[0] in PARTS and k[1] <= b):  # older batches, late copies of b
             for _ in late if key[0] == "traj" else ():
                 self.drops.drop("trajectory", f"agent {key[2]} batch {key[1]}: after the batch was applied")
@@ -273,14 +316,14 @@ class LearnerNode(BusNode):
                                [p["version"] for p in parts], ep["policy"])
             if int(traj.labels.min()) < 0 or int(traj.labels.max()) >= self.net.cfg.classes:
                 raise ValueError(f"batch {b}: labels outside 0..{self.net.cfg.classes - 1}")
+            if self.swarm.staleness == 0 and max(p["version"] for p in parts) != self.version:
+                raise ValueError(f"batch {b} ran on version {max(p['version'] for p in parts)}, not {self.version} "
+                                 "(on-policy: a batch runs on the version it names, its slot)")
         except (ValueError, RuntimeError) as exc:
             self.drops.drop("trajectory", str(exc))
-            self.last_batch = max(self.last_batch, b)
-            self._broadcast(f"batch {b} skipped: {exc}")
+            self._give_up(b, str(exc))
             return
-        if ep["epoch"] > self.epoch:
-            self.save(epoch_file=True)
-            self.epoch = ep["epoch"]
+        self.epoch = ep["epoch"]
         if ep["stage"] != self.stage:
             self.stage = ep["stage"]
             self.opt = make_optimizer(self.net, self.stage, self.cfg)
@@ -303,7 +346,7 @@ class LearnerNode(BusNode):
         self.last_batch = b
         self._last = {"loss": float(rep.loss.detach()), "reward": float(rep.reward.detach().mean()),
                       "logprob_gap": g["logprob_gap"], "q_gap": g["q_gap"], "staleness": staleness}
-        metrics.append(self.out / UPDATES, {"batch": b, "version": self.version, **self._last})
+        metrics.append(self.out / UPDATES, {"batch": b, "slot": ep["slot"], "version": self.version, **self._last})
         self.tb.scalars("learner", {"batch": b, **self._last}, self.version)
         note = ""
         if g["pose_mismatches"]:
@@ -312,8 +355,8 @@ class LearnerNode(BusNode):
         elif staleness:  # expected with --staleness > 0: in the status, not worth a note
             log.debug("learner: batch %d ran on version %d, %d behind (importance ratio %.3f)", b, traj.version, staleness,
                       g["importance_ratio"])
-        if self.updates % max(1, self.swarm.checkpoint_every) == 0:
-            self.save()
+        if ep["epoch_end"] or self.version % max(1, self.swarm.checkpoint_every) == 0:
+            self.save(epoch_file=ep["epoch_end"])  # on disk before anyone hears of the version
         self._broadcast(note)
 
     # --------------------------------------------------------------------------- checkpoints
@@ -326,7 +369,27 @@ class LearnerNode(BusNode):
                                                                "checkpoint_every": max(1, self.swarm.checkpoint_every)})
 
     def save(self, epoch_file: bool = False, final: bool = False) -> Path:
+        """last.pt (the previous one kept as last.prev.pt), and with `epoch_file` or `final` the epoch's
+        file; fsynced, and the update log with them, before the version is published."""
         payload = self.payload()
         if epoch_file or final:
             checkpoint.save(self.out / f"epoch{self.epoch + 1:03d}.pt", payload)
-        return checkpoint.save(self.out / "last.pt", payload)
+        updates = self.out / UPDATES
+        if updates.is_file():
+            with open(updates, "rb+") as fh:
+                os.fsync(fh.fileno())
+        path = checkpoint.save(self.out / "last.pt", payload, keep_previous=True)
+        self._saved = self.version
+        return path
+
+
+def load_run(path: Path, cfg: TrainConfig) -> tuple[Path, dict[str, Any], str]:
+    """The newest loadable checkpoint at `path` (checkpoint.load_latest) if it is a swarm learner's of
+    the run `cfg` describes; CheckpointError naming what differs otherwise."""
+    path, data, why = checkpoint.load_latest(path)
+    if not isinstance(data.get("swarm"), dict) or "model_config" not in data:
+        raise checkpoint.CheckpointError(f"{path} is not a swarm learner's checkpoint (`maic train` writes others)")
+    other = differs(identity(TrainConfig.from_dict(data.get("config", {})).to_dict()), identity(cfg.to_dict()))
+    if other:
+        raise checkpoint.CheckpointError(f"{path} is a checkpoint of another run ({other})")
+    return path, data, why

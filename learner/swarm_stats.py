@@ -32,6 +32,8 @@ class Stats:
     exchange_seconds: float = 0.0
     consensus_seconds: float = 0.0
     rounds: int = 0
+    reruns: int = 0  # training batches run again (their first run's update was lost with a learner or a world)
+    rewinds: int = 0  # times the schedule went back to the learner's version (a learner restart, a batch it gave up)
     failures: list[str] = field(default_factory=list)
     per_batch: list[tuple[int, float, float, float]] = field(default_factory=list)  # episodes, batch, steps, waiting s
 
@@ -52,6 +54,7 @@ class Stats:
         med = [statistics.median(col) for col in zip(*self.per_batch)] if self.per_batch else [0, 0.0, 0.0, 0.0]
         return {
             "episodes": self.episodes, "batches": self.batches, "failed_batches": self.failed,
+            "reruns": self.reruns, "rewinds": self.rewinds,
             "episodes_per_s": self.episodes / self.seconds if self.seconds > 0 else 0.0,
             "batch_ms": 1e3 * self.seconds / b,
             "step_ms": 1e3 * self.steps_seconds / b / max(horizon, 1),

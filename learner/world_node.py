@@ -9,37 +9,40 @@ queryable keyed by pose, would add a round trip to every step (docs/SWARM.md com
 A batch ends when every agent's result has arrived. It fails, is aborted on the bus and run again
 (after the missing process is back, up to `retries` times) when an agent dies (its liveliness token
 disappears: noticed within milliseconds), reports an error (a timeout naming the agent it waited
-for) or says nothing within `batch_timeout`. Training runs the core trainer's schedule (same
-epochs, image order, initial poses and stages) with the learner one update behind at most
-`staleness` batches; evaluation runs the vectorized evaluator's initial poses, so both compare.
+for) or says nothing within `batch_timeout`; a batch run again keeps its slot (its place in the
+schedule), so the agents draw the same moves. Training (learner/world_train.py) runs the core
+trainer's schedule (same epochs, image order, initial poses and stages) exactly once per update,
+whatever dies; evaluation runs the vectorized evaluator's initial poses, so both compare.
 """
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from typing import Callable
 
 import torch
 
 from agents.config import WorldConfig
-from agents.data import ImageSet
 from agents.swarm_config import SwarmConfig
 from bus import keys, wire
 from bus.node import BusNode, Pub, Sub
-from learner.config import TrainConfig
-from learner.schedule import epoch_batches
 from learner.swarm_stats import BatchResult, Stats
 
 log = logging.getLogger("maic.world")
 
 
+LEARNER = ("learner", 0)
+
+
 class WorldError(RuntimeError):
     """The run cannot go on (a process that does not come back, a batch that keeps failing)."""
+
+
+class LearnerRestarted(Exception):
+    """Training: the learner died since the world last heard its version; the batch running is
+    aborted, and the schedule goes on from the version the restarted learner resumes at."""
 
 
 @dataclass
@@ -52,6 +55,8 @@ class BatchSpec:
     mode: str  # "train" or "eval"
     epoch: int = 0
     stage: int = 0
+    slot: int = 0  # its place in the schedule: the k-th training batch of the run, or the k-th of an evaluation
+    epoch_end: bool = False  # the last training batch of its epoch (the learner checkpoints after it)
 
 
 class WorldNode(BusNode):
@@ -67,6 +72,9 @@ class WorldNode(BusNode):
         self.next_batch = 0
         self.version = -1
         self.stats = Stats()
+        self.training = False  # in a training run a learner death aborts the batch running (LearnerRestarted)
+        self.learner_lives = 0  # learner deaths when the world last heard the live learner's version
+        self.on_trained: Callable[[BatchSpec, BatchResult], None] | None = None  # before a training batch's outcome
         self._deaths: dict[tuple[str, int], int] = {}
         self._stopping = False  # after stop, processes leaving is the plan, not news
         self._running = (-1, 0)  # (batch, rows) whose results are awaited: any other result is dropped
@@ -124,6 +132,9 @@ class WorldNode(BusNode):
         else:
             self._deaths[who] = self._deaths.get(who, 0) + 1
             self.box.pop(("alive",) + who)
+            if who == LEARNER:  # a restarted learner goes back to its checkpoint's version: its status is not older
+                with self._status_lock:
+                    self.box.pop(("status",))
             if not self._stopping:
                 log.warning("%s died: its liveliness token %s is gone", name, keys.alive(self.run, *who))
             self.box.notify()
@@ -175,31 +186,47 @@ class WorldNode(BusNode):
 
     # ---------------------------------------------------------------------------- batches
 
+    def learner_died(self) -> bool:
+        return self.training and self._deaths.get(LEARNER, 0) > self.learner_lives
+
     def run_batch(self, spec: BatchSpec) -> BatchResult:
-        """Run one episode batch to its end, re-running it after a failure once everyone is back."""
+        """Run one episode batch to its end, re-running it after a failure once everyone is back
+        (LearnerRestarted, training, when the learner died since the world last heard its version)."""
         for attempt in range(self.swarm.retries + 1):
             self.wait_members(learner=True)
+            if self.learner_died():
+                raise LearnerRestarted()
             b = self.next_batch
             self.next_batch += 1
             out = self._attempt(b, spec)
             if isinstance(out, BatchResult):
                 return out
+            if out is LearnerRestarted:
+                self.fail_batch(b, spec, "the learner died")
+                raise LearnerRestarted()
             self.stats.failed += 1
             self.stats.failures.append(f"batch {b}: {out}")
             log.warning("batch %d failed: %s%s", b, out, "; running it again" if attempt < self.swarm.retries else "")
-            self.publish("control", batch=b, command="abort", reason=out)
-            self.publish("outcome", batch=b, ok=False, reason=out, labels=spec.labels, predicted=torch.zeros(0, dtype=torch.long),
-                         agree=False, seconds=0.0)
-            self.box.discard(lambda k: k[0] == "result" and k[1] == b)
+            self.fail_batch(b, spec, out)
         raise WorldError(f"an episode batch failed {self.swarm.retries + 1} times; last: {out}")
 
-    def _attempt(self, b: int, spec: BatchSpec) -> BatchResult | str:
+    def fail_batch(self, b: int, spec: BatchSpec | None, reason: str) -> None:
+        """Abort batch b on the bus: the agents drop it, and so does the learner (a failed outcome)."""
+        self.publish("control", batch=b, command="abort", reason=reason)
+        labels = spec.labels if spec is not None else torch.zeros(0, dtype=torch.long)
+        self.publish("outcome", batch=b, ok=False, reason=reason, labels=labels, predicted=torch.zeros(0, dtype=torch.long),
+                     agree=False, seconds=0.0)
+        self.box.discard(lambda k: k[0] == "result" and k[1] == b)
+
+    def _attempt(self, b: int, spec: BatchSpec) -> BatchResult | str | type[LearnerRestarted]:
+        # long because: publish, wait (deaths, errors, results) and fold the N results, in the order the protocol has
         rows = spec.poses0.shape[0] * spec.poses0.shape[1]
         deaths = {m: self._deaths.get(m, 0) for m in self.members()}
         self._running = (b, rows)
         start = time.perf_counter()
         self.publish(
-            "episodes", batch=b, epoch=spec.epoch, stage=spec.stage, mode=spec.mode, policy=spec.policy,
+            "episodes", batch=b, slot=spec.slot, epoch_end=spec.epoch_end, epoch=spec.epoch, stage=spec.stage, mode=spec.mode,
+            policy=spec.policy,
             version=self.version, seed=self.seed, communicate=self.communicate, window=self.wcfg.window,
             stride=self.wcfg.stride, horizon=self.wcfg.horizon, consensus=self.swarm.consensus, tol=self.swarm.tol,
             max_rounds=self.swarm.max_rounds,
@@ -207,7 +234,9 @@ class WorldNode(BusNode):
         )
 
         def ready(items):
-            for m, count in deaths.items():  # the learner's death loses an update (see _catch_up), not the batch
+            if self.learner_died():  # training: the schedule goes back to the restarted learner's version
+                return LearnerRestarted
+            for m, count in deaths.items():  # (in an evaluation the learner's death loses nothing)
                 if m[0] == "agent" and self._deaths.get(m, 0) > count:
                     return f"agent {m[1]} died during batch {b} (liveliness token {keys.alive(self.run, *m)} gone)"
             got = []
@@ -225,7 +254,7 @@ class WorldNode(BusNode):
         if out is None:
             missing = [i for i in range(self.n) if self.box.get(("result", b, i)) is None]
             return f"no result from agent {', '.join(map(str, missing))} within {self.swarm.batch_timeout:g} s"
-        if isinstance(out, str):
+        if isinstance(out, str) or out is LearnerRestarted:
             return out
         self.box.discard(lambda k: k[0] == "result" and k[1] == b)
         classes = torch.stack([r["classes"] for r in out])  # (N, rows)
@@ -240,6 +269,8 @@ class WorldNode(BusNode):
             log.warning("batch %d: the agents ended with different classes on %d episodes (consensus %s after %d rounds)",
                         b, int((classes != classes[0]).any(0).sum()), "converged" if all(r["converged"] for r in out) else
                         "hit the round cap", res.rounds)
+        if spec.mode == "train" and self.on_trained is not None:
+            self.on_trained(spec, res)  # (the world's journal: before the learner can apply the batch)
         self.publish("outcome", batch=b, ok=True, reason="", labels=spec.labels, predicted=voted, agree=agree, seconds=seconds)
         self.stats.add(res, rows)
         return res
@@ -254,7 +285,7 @@ class WorldNode(BusNode):
         for start in range(0, len(images), per_batch):
             end = min(start + per_batch, len(images))
             spec = BatchSpec(torch.arange(start, end), images[start:end], labels[start:end], poses0[start:end, None],
-                             policy, "eval")
+                             policy, "eval", slot=start // per_batch)
             predicted.append(self.run_batch(spec).classes)
             if progress and (time.monotonic() - last > 1.0 or end == len(images)):
                 last = time.monotonic()
@@ -265,90 +296,9 @@ class WorldNode(BusNode):
         acc = (pred == labels).float().mean().item() if len(pred) else float("nan")
         return acc, pred
 
-    # --------------------------------------------------------------------------- training
+    # ------------------------------------------------------------------------ the learner
 
-    def train(self, cfg: TrainConfig, train_set: ImageSet, test_set: ImageSet, test_poses: torch.Tensor,
-              out: Path) -> list[dict[str, Any]]:
-        """`maic train`'s schedule (learner/schedule.py) through the swarm, with a test evaluation
-        before the first epoch and after each one, written to swarm_metrics.jsonl."""
-        _, _, H, W = train_set.images.shape
-        rows: list[dict[str, Any]] = []
-        metrics = out / "swarm_metrics.jsonl"
-        out.mkdir(parents=True, exist_ok=True)
-        metrics.write_text("")
-        self._test_row(rows, metrics, test_set, test_poses, 0, 1, {})
-        pending: deque[tuple[int, int]] = deque()
-        for epoch in range(cfg.epochs):
-            correct, seen = 0.0, 0
-            last = time.monotonic()
-            for batch in epoch_batches(cfg, epoch, len(train_set), H, W):
-                idx, B, stage = batch.image_ids, len(batch.image_ids), batch.stage
-                self._catch_up(pending)
-                labels = train_set.labels[idx]
-                spec = BatchSpec(idx, train_set.images[idx], labels, batch.poses0, batch.policy, "train", epoch, stage)
-                lives = self._deaths.get(("learner", 0), 0)  # before the batch: a death during it loses its update
-                res = self.run_batch(spec)
-                pending.append((res.batch, lives))
-                correct += (res.classes.view(B, batch.rollouts) == labels[:, None]).float().mean().item() * B
-                seen += B
-                if time.monotonic() - last > 1.0:
-                    last = time.monotonic()
-                    log.info("train epoch %d (stage %d): %d/%d images, weights version %d, train accuracy %.2f%%, %.0f episodes/s",
-                             epoch + 1, stage, seen, len(train_set), self.version, 100 * correct / seen,
-                             self.stats.summary(self.wcfg.horizon)["episodes_per_s"])
-            self._catch_up(pending, everything=True)
-            self._test_row(rows, metrics, test_set, test_poses, epoch + 1, stage, {"train_accuracy": correct / max(seen, 1)})
-        return rows
-
-    def _test_row(self, rows: list[dict[str, Any]], metrics: Path, test_set: ImageSet, test_poses: torch.Tensor,
-                  epoch: int, stage: int, extra: dict[str, Any]) -> None:
-        acc, _ = self.evaluate(test_set.images, test_set.labels, test_poses, "greedy", self.swarm.episodes, progress=False)
-        row = {"epoch": epoch, "stage": stage, "version": self.version, **extra, "test_greedy": acc,
-               **{k: v for k, v in self.stats.summary(self.wcfg.horizon).items() if k != "failures"}}
-        rows.append(row)
-        with open(metrics, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
-        log.info("epoch %d (stage %d): version %d, %stest accuracy %.2f%%", epoch, stage, self.version,
-                 f"train accuracy {100 * extra['train_accuracy']:.2f}%, " if "train_accuracy" in extra else "", 100 * acc)
-
-    def _catch_up(self, pending: deque[tuple[int, int]], everything: bool = False) -> None:
-        """Wait until at most `staleness` trained batches (none with `everything`) await the learner.
-
-        pending holds (batch, learner deaths when it was issued): a learner that died since then lost
-        that update, whenever it died; its restart is recognised by the first status after its new token.
-        """
-        limit = 0 if everything else self.swarm.staleness
-        learner = ("learner", 0)
-        while len(pending) > limit:
-            oldest, lives = pending[0]
-
-            def ready(items):
-                if self._deaths.get(learner, 0) > lives:  # died since that batch was issued: its update is lost
-                    return ("restarted", None)
-                st = items.get(("status",))
-                return ("acked", st) if st is not None and st["batch"] >= oldest else None
-
-            out = self.wait(ready, self.swarm.update_timeout, f"the learner did not apply batch {oldest} within "
-                            f"{self.swarm.update_timeout:g} s (key {keys.status(self.run)})", WorldError)
-            how, st = out
-            if how == "restarted":
-                self.wait_members()
-                st = self._status_of_live_learner()
-                log.warning("the learner restarted from its checkpoint of batch %d: the updates of the batches after it "
-                            "are lost (%s were still pending)", st["batch"], ", ".join(str(b) for b, _ in pending))
-                log.info("the learner resumed at weights version %d (last batch it applied: %d)", st["version"], st["batch"])
-                pending.clear()
-            else:
-                while pending and pending[0][0] <= st["batch"]:
-                    pending.popleft()
-            if st["version"] < self.version:
-                log.warning("weights version went down from %d to %d", self.version, st["version"])
-            self.version = st["version"]
-            if st["note"]:
-                log.info("learner: %s", st["note"])
-
-
-    def _status_of_live_learner(self) -> dict:
+    def status_of_live_learner(self) -> dict:
         """The status of the learner that holds the token now: asked of its queryable (a dead learner
         answers nothing), since its first publication may have arrived before its token did."""
         self.box.pop(("status",))
@@ -360,6 +310,18 @@ class WorldNode(BusNode):
                 return st
         raise WorldError(f"the learner came back but answered no status query within {self.swarm.join_timeout:g} s "
                          f"(key {keys.status(self.run)})")
+
+    def sync_learner(self) -> dict:
+        """Training: wait for the live learner and take its status as the truth (its version is the
+        number of updates it has applied, so the next slot it can apply); deaths before now are seen."""
+        while True:
+            self.wait_members()
+            lives = self._deaths.get(LEARNER, 0)
+            st = self.status_of_live_learner()
+            if self._deaths.get(LEARNER, 0) == lives:  # (else it died again while answering: ask the next one)
+                self.learner_lives = lives
+                self.version = st["version"]
+                return st
 
 
 def _names(members: list[tuple[str, int]]) -> str:

@@ -165,7 +165,7 @@ def test_the_issues_episodes_payload_is_refused_on_arrival():
     def ep(**over):
         base = {"images": torch.zeros(50, 1, 28, 28), "poses0": torch.zeros(50, 1, 5, 2, dtype=torch.long),
                 "image_ids": torch.arange(50), "window": 4, "stride": 4, "horizon": 7, "tol": 1e-6, "max_rounds": 100,
-                "version": 3}
+                "version": 3, "slot": 0}
         return {**base, **over}
 
     check_episodes(ep(), 5, ModelConfig(window=4))
@@ -199,7 +199,7 @@ def test_the_learner_drops_replays_of_applied_batches_and_takes_the_trajectory_t
     node = LearnerNode(cfg, SwarmConfig(), load_graph("complete", 2), net, out="")
     B, R, T = 3, 2, cfg.horizon
     poses0 = torch.zeros(B, R, 2, 2, dtype=torch.long)
-    ep = {"batch": 4, "mode": "train", "images": torch.zeros(B, 1, 28, 28), "poses0": poses0, "image_ids": torch.arange(B),
+    ep = {"batch": 4, "slot": 0, "epoch_end": False, "mode": "train", "images": torch.zeros(B, 1, 28, 28), "poses0": poses0, "image_ids": torch.arange(B),
           "window": cfg.window, "stride": 0, "horizon": T, "tol": 1e-6, "max_rounds": 10, "version": 0, "policy": "sample"}
     node._on_episodes(ep)
     with pytest.raises(WireError, match="again"):
