@@ -82,7 +82,8 @@ class SwarmConfig(DictConfig):
     start: str = _f("fork", "how maic swarm starts its processes: forked from one server that imported torch and maic once "
                             "(deploy/forkserver.py: fast, pages shared) or exec'd, each a fresh interpreter", "swarm",
                     choices=("fork", "exec"))
-    restarts: int = _f(0, "maic swarm: times an agent or the learner is restarted after dying (0 = fail fast)", "faults", min=0)
+    restarts: int = _f(0, "maic swarm: times each process (an agent, the learner, the world) is restarted after dying; "
+                        "a training loses no update to it (0 = fail fast)", "faults", min=0)
     tls: str = _f("", "secure mode: a folder made by `maic keys`; every process is a client of the router hub over mutual "
                       "TLS and the hub enforces the graph (default: off; --hub then defaults to tls/127.0.0.1:7447)", "swarm")
     faults: str = _f("", "lossy links: drop=P,dup=P,delay=Dms,seed=S applied per link to msg and consensus payloads "

@@ -8,10 +8,12 @@ never a bare fork of itself (a child forked after a session was opened hangs). C
 own session, so Ctrl-C reaches only the supervisor, which then shuts them down; each child also
 watches the supervisor and exits if it disappears, so nothing is orphaned.
 
-It ends when the world does: exit 0 after the others stopped too. Any other process that dies is
-restarted up to `restarts` times (the learner with --resume, from its checkpoint); otherwise, or
-when the world fails, everything is shut down (SIGTERM, then SIGKILL after a grace period) and the
-exit code is 1 with the reason; Ctrl-C gives 130.
+It ends when the world does: exit 0 after the others stopped too. Any process that dies is
+restarted up to `restarts` times, each (the learner and the world with --resume: from its checkpoint,
+from its journal; docs/SWARM.md, "What survives what"); the world only when a signal killed it, not
+when it gave up (exit 1: a batch that keeps failing, a process that never comes back) or refused
+its run folder (exit 2). Otherwise everything is shut down (SIGTERM, then SIGKILL after a grace
+period) and the exit code is 1 with the reason; Ctrl-C gives 130.
 """
 from __future__ import annotations
 
@@ -41,6 +43,12 @@ log = logging.getLogger("maic.swarm")
 
 GRACE = 5.0  # seconds between SIGTERM and SIGKILL
 FINISH = 20.0  # seconds the others get to stop after the world is done
+
+
+def killed(rc: int) -> bool:
+    """Whether exit status `rc` is a death by a signal (SIGKILL: rc < 0; SIGTERM through a process's
+    handler, deploy/lifecycle.py: 128 + signum), not a process's own decision to exit."""
+    return rc < 0 or rc > 128
 
 
 def describe_exit(rc: int) -> str:
@@ -85,7 +93,8 @@ def children(plan: SwarmPlan, path: Path) -> list[Child]:
     out = [Child("learner", learner, restart_argv=learner + ["--resume"], fork=fork)]
     out += [Child(f"agent {i}", command("agent", "--plan", str(path), "--id", str(i)), fork=fork)
             for i in range(plan.train.agents)]
-    out.append(Child("world", command("world", "--plan", str(path), "--no-serve-hub"), fork=fork))
+    world = command("world", "--plan", str(path), "--no-serve-hub")
+    out.append(Child("world", world, restart_argv=world + ["--resume"], fork=fork))
     return out
 
 
@@ -100,9 +109,9 @@ def supervise(children: list[Child], swarm: SwarmConfig) -> int:
                 rc = child.proc.poll() if child.proc is not None else None
                 if rc is None:
                     continue
-                if child is world:
-                    if rc == 0:
-                        return finish(children)
+                if child is world and rc == 0:
+                    return finish(children)
+                if child is world and not killed(rc):
                     return fail(children, f"the world failed ({describe_exit(rc)})")
                 if rc == 0:
                     child.proc = None  # a clean stop (the world said so)

@@ -49,7 +49,8 @@ def add_commands(sub) -> None:
     _common(p)
     p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
     p.add_argument("--summary", default="", help="write the world's figures (accuracy, episodes/s, latencies) as JSON")
-    p.add_argument("--resume", action="store_true", help="--train: the learner resumes from --out's last.pt")
+    p.add_argument("--resume", action="store_true", help="--train: continue the run in --out (the learner from its last.pt, "
+                   "the world from its journal) exactly as it would have gone on; refused if --out holds no such run")
     p.add_argument("--secure", action="store_true",
                    help="secure mode with fresh keys (a temporary CA, unless --tls DIR names keys): every process a client "
                         "of the supervisor's router hub over mutual TLS, the graph enforced by its access control")
@@ -69,6 +70,8 @@ def add_commands(sub) -> None:
                    help="listen on --hub, so the other processes can connect to it (default: on)")
     p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
     p.add_argument("--summary", default="", help="write the world's figures as JSON")
+    p.add_argument("--resume", action="store_true", help="--train: continue from --out's world journal if there is one "
+                   "(else start the run); what a restart of the world runs")
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("hub", help="secure mode: the router hub alone (mutual TLS, the graph as its access control)")
@@ -165,6 +168,15 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         raise ConfigError(f"--secure with --zenoh-config {plan.swarm.zenoh_config}: choose one (--secure builds the sessions itself)")
     if not 0 <= args.watch_port <= 65535:
         raise ConfigError(f"--watch-port {args.watch_port}: a TCP port, 0..65535 (0 = a free one)")
+    if plan.mode == "train":
+        from deploy.run_folder import check_resumable, clear_for_fresh
+
+        if args.resume:  # before anything is written: a folder that is not this run's stays as it was
+            log.info("maic swarm: resuming %s", check_resumable(plan.train, plan.swarm))
+        else:
+            gone = clear_for_fresh(plan.train.out)
+            if gone:
+                log.info("maic swarm: a fresh run in %s (removed the last run's %s)", plan.train.out, ", ".join(gone))
     keys_dir = ""
     if args.secure and not plan.swarm.tls:  # fresh keys for this run only, in a 0700 temporary folder
         from deploy.keys import make_keys
@@ -208,6 +220,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
 
 def cmd_learner(args: argparse.Namespace) -> int:
     from deploy.lifecycle import Shutdown
+    from learner import checkpoint
     from learner.server import LearnerNode
 
     _process("learner", args)
@@ -219,7 +232,7 @@ def cmd_learner(args: argparse.Namespace) -> int:
             node = LearnerNode.serving(Path(plan.checkpoint), swarm, graph)
         else:
             last = Path(cfg.out) / "last.pt"
-            if plan.resume and last.is_file():
+            if plan.resume and (last.is_file() or checkpoint.previous(last).is_file()):
                 node = LearnerNode.resume(last, cfg, swarm, graph)
             else:
                 node = _fresh_learner(cfg, swarm, graph)
@@ -241,6 +254,32 @@ def _fresh_learner(cfg: TrainConfig, swarm: SwarmConfig, graph):
     return node
 
 
+GAVE_UP = 1  # the world's exit code when the run cannot go on (WorldError): a supervisor does not restart it
+
+
+def _run_world(node, plan, test, train_set, record, summary: dict) -> None:
+    """The world's work: the evaluation (predictions written) or the training (learner/world_train.py)."""
+    from deploy.flags import write_predictions
+    from learner.evaluate import eval_poses
+    from learner.world_train import Trainer
+
+    cfg, swarm = plan.train, plan.swarm
+    _, _, H, W = test.images.shape
+    node.wait_members()
+    node.wait_version()
+    test_poses = eval_poses(cfg.world_config(), len(test), node.n, H, W, cfg.seed)
+    if plan.mode == "eval":
+        acc, pred = node.evaluate(test.images, test.labels, test_poses, swarm.policy, swarm.episodes)
+        summary["accuracy"] = acc
+        if plan.predictions:
+            write_predictions(plan.predictions, test.labels.tolist(), pred.tolist())
+            log.info("predictions: %s", plan.predictions)
+    else:
+        rows = Trainer(node, cfg, train_set, test, test_poses, record, Path(cfg.out)).run()
+        summary["epochs"] = rows
+        summary["accuracy"] = rows[-1]["test_greedy"] if rows else float("nan")
+
+
 def cmd_world(args: argparse.Namespace) -> int:
     exit_now(_world(args))
 
@@ -249,9 +288,8 @@ def _world(args: argparse.Namespace) -> int:
     from agents.data import load_configured
     from deploy.lifecycle import Shutdown
     from bus.node import Stop
-    from deploy.flags import write_predictions
     from deploy.hub import hosting
-    from learner.evaluate import eval_poses
+    from learner import journal
     from learner.world_node import WorldError, WorldNode
 
     _process("world", args)
@@ -261,30 +299,27 @@ def _world(args: argparse.Namespace) -> int:
     test = load_configured(cfg, False).subset(cfg.test_subset)
     train_set = None if evaluating else load_configured(cfg, True).subset(cfg.train_subset)
     wcfg = cfg.world_config()
-    _, _, H, W = test.images.shape
+    record = None
+    if not evaluating:  # the world's journal: its place in the schedule (another run's, or a corrupt one: exit 2)
+        run = journal.identity(cfg.to_dict(), swarm.to_dict())
+        record = journal.Journal.resume(cfg.out, run) if plan.resume else journal.Journal.create(cfg.out, run)
     # secure mode: the hub is a router of its own in this process (deploy/hub.py); the world is one of its clients
     node = WorldNode(graph.n, test.classes, wcfg, swarm, cfg.communicate, seed=cfg.seed, serve_hub=args.serve_hub and not swarm.tls)
     summary: dict = {"mode": plan.mode, "agents": graph.n, "graph": graph.source}
     try:
         with hosting(swarm, graph, args.serve_hub), node:
-            node.wait_members()
-            node.wait_version()
-            test_poses = eval_poses(wcfg, len(test), graph.n, H, W, cfg.seed)
             try:
-                if evaluating:
-                    acc, pred = node.evaluate(test.images, test.labels, test_poses, swarm.policy, swarm.episodes)
-                    summary["accuracy"] = acc
-                    if plan.predictions:
-                        write_predictions(plan.predictions, test.labels.tolist(), pred.tolist())
-                        log.info("predictions: %s", plan.predictions)
+                if record is not None and record.state.done:  # restarted after the end: the others may have left
+                    log.info("the world's journal says this run is done")
+                    summary["epochs"] = [record.state.rows[e] for e in sorted(record.state.rows)]
+                    summary["accuracy"] = summary["epochs"][-1]["test_greedy"]
+                    node.version = summary["epochs"][-1]["version"]
                 else:
-                    rows = node.train(cfg, train_set, test, test_poses, Path(cfg.out))
-                    summary["epochs"] = rows
-                    summary["accuracy"] = rows[-1]["test_greedy"] if rows else float("nan")
+                    _run_world(node, plan, test, train_set, record, summary)
             except WorldError as exc:
                 node.stop(f"the world failed: {exc}")
                 log.error("maic world: error: %s", exc)
-                return 1
+                return GAVE_UP
             node.stop("done")
             summary.update(node.stats.summary(wcfg.horizon))
             summary["version"] = node.version
