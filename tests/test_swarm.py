@@ -482,22 +482,25 @@ def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm
     assert "Traceback" not in text
 
 
-def test_learner_restart_resumes_from_its_checkpoint_with_rising_versions(swarm, tmp_path):
+def test_learner_restart_resumes_at_its_checkpoint_and_the_world_runs_the_lost_batches_again(swarm, tmp_path):
+    """Versions count the updates applied: a SIGKILLed learner comes back at its checkpoint's version, the
+    world runs again the batches after it, and the run ends with every update applied once (32 of 32)."""
     out = tmp_path / "run"
     s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "2048", "--test-subset", "64",
               "--epochs-walk", "1", "--epochs-policy", "0", "--rollouts", "2", "--out", str(out), "--restarts", "1",
               "--checkpoint-every", "3")
-    _, m = s.wait_line(r"train epoch 1 \(stage 1\): \d+/2048 images, weights version (\d+)", timeout=90)
-    before = int(m.group(1))
+    s.wait_line(r"train epoch 1 \(stage 1\): \d+/2048 images, weights version (\d+)", timeout=90)
     killed = _sigkill_mid_episode(s, "learner")
     s.wait_line(r"\[world\] learner died", after=killed - 0.05)
-    _, m = s.wait_line(r"resumed from \S+last\.pt \(version (\d+) saved, now (\d+)\)")
-    saved, now = int(m.group(1)), int(m.group(2))
-    assert now == saved + 3 and now > before
-    s.wait_line(r"\[world\] the learner resumed at weights version")
+    _, m = s.wait_line(r"resumed from \S+last\.pt at version (\d+) \((\d+) updates applied\)")
+    saved = int(m.group(1))
+    assert saved % 3 == 0 or saved == 32  # a checkpoint every 3 updates, and at the epoch's end
+    _, m = s.wait_line(rf"\[world\] the learner restarted at weights version {saved} \(its checkpoint\): the schedule "
+                       rf"goes on from slot {saved}, running again the (\d+) batch")
+    assert int(m.group(1)) <= 3
     assert s.finish(timeout=150) == 0, s.text()
-    versions = [int(v) for v in re.findall(r"weights version (\d+), train accuracy", s.text())]
-    assert versions == sorted(versions) and len(set(versions)) == len(versions)
     from learner.checkpoint import load
 
-    assert load(out / "last.pt")["weights_version"] > now
+    assert load(out / "last.pt")["weights_version"] == 2048 // 64  # every update once: none lost, none twice
+    rows = [json.loads(line) for line in (out / "learner_updates.jsonl").read_text().splitlines()]
+    assert [r["version"] for r in rows] == list(range(1, 33)) and [r["slot"] for r in rows] == list(range(32))
