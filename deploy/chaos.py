@@ -35,6 +35,13 @@ from typing import Any
 
 STARTED = re.compile(r"\[swarm\] started (world|learner|agent \d+) \(pid (\d+)\)")
 TRAINING = re.compile(r"\[world\] epoch 0 \(stage")  # the first metrics row: the swarm is up and training
+ROW = re.compile(r"\[world\] epoch \d+ \(stage")
+BACK = {  # the line that says the swarm is whole again after a kill of ...
+    "agent": r"\[world\] {victim} is back",
+    "learner": r"\[world\] the learner restarted at weights version",
+    "world": r"\[world\] (the learner is at weights version|the world's journal says)",
+    "everything": r"\[world\] (the learner is at weights version|the world's journal says)",
+}
 METRICS, UPDATES = "swarm_metrics.jsonl", "learner_updates.jsonl"
 
 
@@ -113,7 +120,7 @@ class SwarmProcess:
                 self.lines.append((time.monotonic(), line))
                 self._cond.notify_all()
             if self._log:
-                self._log.write(line + "\n")
+                self._log.write(f"{time.monotonic() - self.started:8.2f} {line}\n")
                 self._log.flush()
         with self._cond:
             self._cond.notify_all()
@@ -127,6 +134,12 @@ class SwarmProcess:
                     return any(pattern.search(line) for _, line in self.lines)
                 self._cond.wait(min(left, 0.2))
         return True
+
+    def back_after(self, when: float, victim: str) -> float | None:
+        """Seconds from `when` (monotonic) to the first line saying the swarm recovered from killing `victim`."""
+        rx = re.compile(BACK[victim.split()[0]].format(victim=victim))
+        with self._cond:
+            return next((t - when for t, line in self.lines if t >= when and rx.search(line)), None)
 
     def kill(self, name: str) -> int | None:
         """SIGKILL the current process of `name` ('world', 'learner', 'agent 1'); its pid, or None if none lives."""
@@ -209,7 +222,8 @@ class KillPlan:
 class Report:
     rc: int = 0
     seconds: float = 0.0  # wall time of the whole run (all its `maic swarm` commands)
-    kills: list[dict[str, Any]] = field(default_factory=list)
+    train_seconds: float = 0.0  # the last command's first metrics row to its last (training and the test evaluations)
+    kills: list[dict[str, Any]] = field(default_factory=list)  # at (s from the start), victim, pid, back_s (to recovery)
     reruns: int = 0  # training batches run again (the world's journal: slot records beyond the first)
     mismatches: int = 0  # re-runs whose result differed from the first run's (0: deterministic)
     world_starts: int = 0
@@ -235,7 +249,8 @@ def run(swarm_args: list[str], out: Path, plan: KillPlan | None = None, whole_sw
         if whole_swarm_at > 0:
             time.sleep(whole_swarm_at)
             if swarm.proc.poll() is None:
-                rep.kills.append({"at": round(time.monotonic() - t0, 2), "victim": "everything", "pids": swarm.kill_all()})
+                now = time.monotonic()
+                rep.kills.append({"at": round(now - t0, 2), "victim": "everything", "pids": swarm.kill_all(), "when": now})
                 swarm.finish(30)
                 rep.leftovers += swarm.leftovers()
                 texts.append(swarm.text())
@@ -244,13 +259,19 @@ def run(swarm_args: list[str], out: Path, plan: KillPlan | None = None, whole_sw
             time.sleep(gap)
             if swarm.proc.poll() is not None:
                 break
+            now = time.monotonic()
             pid = swarm.kill(victim)
-            rep.kills.append({"at": round(time.monotonic() - t0, 2), "victim": victim, "pid": pid})
+            rep.kills.append({"at": round(now - t0, 2), "victim": victim, "pid": pid, "when": now})
         rep.rc = swarm.finish(timeout)
     finally:
         if swarm.proc.poll() is None:
             swarm.proc.kill()
         rep.seconds = time.monotonic() - t0
+        rows = [when for when, line in swarm.lines if ROW.search(line)]
+        rep.train_seconds = rows[-1] - rows[0] if rows else 0.0
+        for k in rep.kills:
+            back = swarm.back_after(k.pop("when"), k["victim"]) if k.get("pid", 1) is not None else None
+            k["back_s"] = round(back, 2) if back is not None else None
         rep.leftovers += swarm.leftovers()
         texts.append(swarm.text())
         rep.text = "\n".join(texts)

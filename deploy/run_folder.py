@@ -15,7 +15,6 @@ from pathlib import Path
 from agents.swarm_config import SwarmConfig
 from learner import checkpoint, journal
 from learner.config import TrainConfig
-from learner.server import load_run
 
 RESUMABLE = ("last.pt", checkpoint.previous("last.pt").name, "last.pt.tmp", journal.FILE)
 
@@ -31,7 +30,7 @@ def check_resumable(cfg: TrainConfig, swarm: SwarmConfig) -> str:
     if not (folder / "last.pt").is_file() and not (folder / journal.FILE).is_file():
         raise RunFolderError(f"{where}: no swarm run to continue there (no last.pt, no {journal.FILE})")
     try:
-        path, data, why = load_run(folder / "last.pt", cfg)
+        path, data, why = checkpoint.load_swarm_run(folder / "last.pt", cfg.to_dict())
     except checkpoint.CheckpointError as exc:
         raise RunFolderError(f"{where}: {exc}") from None
     if not (folder / journal.FILE).is_file():

@@ -88,6 +88,23 @@ def load(path: str | os.PathLike) -> dict[str, Any]:
     return data
 
 
+def load_swarm_run(path: str | os.PathLike, config: dict[str, Any]) -> tuple[Path, dict[str, Any], str]:
+    """`load_latest(path)` if that is a swarm learner's checkpoint of the run whose TrainConfig is
+    `config` (learner/journal.identity: the options but for where and how it computes); else
+    CheckpointError naming what differs."""
+    from learner.config import TrainConfig
+    from learner.journal import differs, identity
+
+    path, data, why = load_latest(path)
+    if not isinstance(data.get("swarm"), dict) or "model_config" not in data:
+        raise CheckpointError(f"{path} is not a swarm learner's checkpoint (`maic train` writes others)")
+    theirs = TrainConfig.from_dict(data.get("config", {})).to_dict()
+    other = differs(identity(theirs), identity(TrainConfig.from_dict(config).to_dict()))
+    if other:
+        raise CheckpointError(f"{path} is a checkpoint of another run ({other})")
+    return path, data, why
+
+
 def payload(
     config: DictConfig,
     model: torch.nn.Module,

@@ -37,7 +37,6 @@ from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 from learner import checkpoint, metrics, replay
 from learner.config import TrainConfig
-from learner.journal import differs, identity
 from learner.schedule import stage_of
 from learner.tensorboard import open_writer
 from learner.train import make_optimizer, set_learning_rate
@@ -97,7 +96,7 @@ class LearnerNode(BusNode):
     def resume(cls, path: Path, cfg: TrainConfig, swarm: SwarmConfig, graph: Graph) -> "LearnerNode":
         """Continue from the newest checkpoint at `path` that loads (else the previous one), at its version:
         the updates after it are lost here, and the world runs their batches again."""
-        path, data, why = load_run(path, cfg)
+        path, data, why = checkpoint.load_swarm_run(path, cfg.to_dict())
         if why:
             log.warning("learner: %s", why)
         net = AgentNet(ModelConfig.from_dict(data["model_config"]))
@@ -189,12 +188,16 @@ class LearnerNode(BusNode):
         log.warning("learner: agent %d died (its liveliness token is gone)", who[1])
 
     def _on_query_weights(self, query) -> None:
+        if not self._weights_bytes:  # (asked before the first broadcast: the asker asks again)
+            return
         try:
             query.reply(keys.weights(self.run), self._weights_bytes)
         except Exception as exc:  # a query that went away: nothing to do
             log.debug("weights query: %s", exc)
 
     def _on_query_status(self, query) -> None:
+        if not self._status_bytes:
+            return
         try:
             query.reply(keys.status(self.run), self._status_bytes)
         except Exception as exc:
@@ -382,14 +385,3 @@ class LearnerNode(BusNode):
         self._saved = self.version
         return path
 
-
-def load_run(path: Path, cfg: TrainConfig) -> tuple[Path, dict[str, Any], str]:
-    """The newest loadable checkpoint at `path` (checkpoint.load_latest) if it is a swarm learner's of
-    the run `cfg` describes; CheckpointError naming what differs otherwise."""
-    path, data, why = checkpoint.load_latest(path)
-    if not isinstance(data.get("swarm"), dict) or "model_config" not in data:
-        raise checkpoint.CheckpointError(f"{path} is not a swarm learner's checkpoint (`maic train` writes others)")
-    other = differs(identity(TrainConfig.from_dict(data.get("config", {})).to_dict()), identity(cfg.to_dict()))
-    if other:
-        raise checkpoint.CheckpointError(f"{path} is a checkpoint of another run ({other})")
-    return path, data, why
