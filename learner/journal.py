@@ -35,7 +35,7 @@ FORMAT, VERSION = "maic-world-journal", 1
 BATCH_IDS = 10**9  # batch ids per world start: the k-th start numbers its batches from k·BATCH_IDS
 # TrainConfig fields that say where or how a run computes, not what: they may differ on --resume
 HOW = ("data_dir", "download", "threads", "progress", "tensorboard", "out", "device", "nproc", "gradient_sum", "compile")
-SWARM_WHAT = ("staleness", "tol", "max_rounds", "episodes", "robust", "policy")  # SwarmConfig fields that change results
+SWARM_WHAT = ("staleness", "consensus", "tol", "max_rounds", "episodes", "robust", "policy")  # SwarmConfig fields that change results
 # the columns of a metrics row that are results (equal, bit for bit, in a run disturbed by faults and an
 # undisturbed one); the others are run health: timings, and counters of batches run (re-runs included)
 RESULTS = ("epoch", "stage", "version", "train_accuracy", "test_greedy")
