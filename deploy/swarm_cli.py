@@ -265,8 +265,6 @@ def _run_world(node, plan, test, train_set, record, summary: dict) -> None:
 
     cfg, swarm = plan.train, plan.swarm
     _, _, H, W = test.images.shape
-    node.wait_members()
-    node.wait_version()
     test_poses = eval_poses(cfg.world_config(), len(test), node.n, H, W, cfg.seed)
     if plan.mode == "eval":
         acc, pred = node.evaluate(test.images, test.labels, test_poses, swarm.policy, swarm.episodes)
@@ -299,22 +297,26 @@ def _world(args: argparse.Namespace) -> int:
     test = load_configured(cfg, False).subset(cfg.test_subset)
     train_set = None if evaluating else load_configured(cfg, True).subset(cfg.train_subset)
     wcfg = cfg.world_config()
-    record = None
-    if not evaluating:  # the world's journal: its place in the schedule (another run's, or a corrupt one: exit 2)
-        run = journal.identity(cfg.to_dict(), swarm.to_dict())
-        record = journal.Journal.resume(cfg.out, run) if plan.resume else journal.Journal.create(cfg.out, run)
+    run = journal.identity(cfg.to_dict(), swarm.to_dict())
+    # the world's journal (its place in the schedule): another run's, or a corrupt one, is exit 2 before anything
+    known = journal.check(cfg.out, run) if plan.resume and not evaluating else None
     # secure mode: the hub is a router of its own in this process (deploy/hub.py); the world is one of its clients
     node = WorldNode(graph.n, test.classes, wcfg, swarm, cfg.communicate, seed=cfg.seed, serve_hub=args.serve_hub and not swarm.tls)
     summary: dict = {"mode": plan.mode, "agents": graph.n, "graph": graph.source}
     try:
         with hosting(swarm, graph, args.serve_hub), node:
+            done = known is not None and known.done  # restarted after the end: the others may have left
+            if not done:
+                node.wait_members()
+                node.wait_version()
             try:
-                if record is not None and record.state.done:  # restarted after the end: the others may have left
+                if done:
                     log.info("the world's journal says this run is done")
-                    summary["epochs"] = [record.state.rows[e] for e in sorted(record.state.rows)]
+                    summary["epochs"] = [known.rows[e] for e in sorted(known.rows)]
                     summary["accuracy"] = summary["epochs"][-1]["test_greedy"]
                     node.version = summary["epochs"][-1]["version"]
                 else:
+                    record = None if evaluating else (journal.Journal.resume if plan.resume else journal.Journal.create)(cfg.out, run)
                     _run_world(node, plan, test, train_set, record, summary)
             except WorldError as exc:
                 node.stop(f"the world failed: {exc}")

@@ -133,6 +133,19 @@ def read(path: str | os.PathLike) -> State:
     return state
 
 
+def check(folder: str | os.PathLike, run: dict[str, Any]) -> State | None:
+    """What the journal of `run` in `folder` says (None: there is none), without writing anything;
+    JournalError if it is another run's or corrupt."""
+    path = Path(folder) / FILE
+    if not path.is_file():
+        return None
+    state = read(path)
+    why = differs(state.run, run)
+    if why:
+        raise JournalError(f"{path} is the journal of another run ({why})")
+    return state
+
+
 class Journal:
     """The world's journal file, open for appending; `state` is what it says so far."""
 
@@ -160,12 +173,9 @@ class Journal:
         """The journal of `run` in `folder`, continued (a new one if there is none); JournalError if it
         belongs to another run or is corrupt. A torn last line is cut off."""
         path = Path(folder) / FILE
-        if not path.is_file():
+        state = check(folder, run)
+        if state is None:
             return cls.create(folder, run)
-        state = read(path)
-        why = differs(state.run, run)
-        if why:
-            raise JournalError(f"{path} is the journal of another run ({why})")
         if state.good_bytes < path.stat().st_size:
             os.truncate(path, state.good_bytes)
             log.warning("world journal: a torn last record (the world was killed while writing it) was cut off")

@@ -74,3 +74,24 @@ def test_the_namespaces_are_deleted_when_the_run_fails(prefix, tmp_path):
             assert _root_network() == before  # no link, no address outside the namespaces (the bridge has one of its own)
             raise RuntimeError("boom")
     assert not netns.leftovers(prefix)
+
+
+def test_a_training_across_namespaced_hosts_survives_a_kill_of_each_role_restarted_by_hand(prefix, tmp_path, capfd):
+    """`maic world`, `maic learner` and `maic agent` on their own hosts, each SIGKILLed once mid-training and
+    restarted by hand with an operator's command (`--resume` for the world and the learner): the run ends
+    with the bits of the same training run undisturbed by `maic swarm` on one host."""
+    from deploy import chaos, netns_chaos
+    from test_chaos import ARGS
+
+    train = [a for i, a in enumerate(ARGS) if a not in ("--agents", "--graph") and ARGS[i - 1] not in ("--agents", "--graph")]
+    out = tmp_path / "hosts"
+    argv = ["--out", str(out), "--agents", "2", "--graph", "complete", "--kill", "world,learner,agent-1", "--gap", "1",
+            "--prefix", prefix, "--", *train]
+    assert netns_chaos.main(argv) == 0, capfd.readouterr().err[-6000:]
+    err = capfd.readouterr().err
+    assert "killed and restarted: world, learner, agent 1" in err
+    assert not netns.leftovers(prefix)
+    reference = tmp_path / "one-host"
+    rep = chaos.run(ARGS, reference, timeout=300)
+    assert rep.rc == 0, rep.text[-3000:]
+    assert chaos.differences(chaos.digest(reference), chaos.digest(out)) == []
