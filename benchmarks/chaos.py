@@ -3,9 +3,11 @@ of random processes, and SIGKILLed whole then resumed; the three must end with t
 
 Per kill: `back_s`, from the kill to the line that says the swarm is whole again (the world's "agent
 i is back", "the learner restarted at ...", a restarted world's "the learner is at ..."), and
-`cost_per_kill_s` = (Σ back_s + batches run again × the undisturbed run's time per update) / kills;
-the wall-time difference per kill is given too, but the load of this shared machine changes more
-between runs than the kills cost.
+`cost_per_kill_s` = (Σ back_s + batches run again × the undisturbed run's time per update) / kills,
+a lower bound (it leaves out the batch a kill cut short and the rejoining after the token is
+back); and what the kills cost as a whole: `train_lost_per_kill_s`, the training time (first to
+last metrics row) beyond the undisturbed run's, per kill, and the same for the wall time. The
+load of this shared machine changes between runs too, so compare runs made close together.
 
     MAIC_DATA_DIR=... nice python benchmarks/chaos.py [--preset issue] [--seed 0] [--kills 19] [--gap 3,9]
 
@@ -119,6 +121,8 @@ def main() -> int:
             row["wall_overhead_per_kill_s"] = round((row["seconds"] - base["seconds"]) / row["kills_landed"], 2)
             backs = [k["back_s"] for k in row["kills"] if k.get("back_s") is not None]
             row["cost_per_kill_s"] = round((sum(backs) + row["batches_rerun"] * per_update) / row["kills_landed"], 2)
+            if row["run"] == "chaos":  # one `maic swarm` command: its training time against the undisturbed one's
+                row["train_lost_per_kill_s"] = round((row["train_seconds"] - base["train_seconds"]) / row["kills_landed"], 2)
     cost = save_cost(work / "undisturbed")
     result = {
         "command": "python benchmarks/chaos.py " + " ".join(sys.argv[1:]),

@@ -270,7 +270,8 @@ def run(swarm_args: list[str], out: Path, plan: KillPlan | None = None, whole_sw
         rows = [when for when, line in swarm.lines if ROW.search(line)]
         rep.train_seconds = rows[-1] - rows[0] if rows else 0.0
         for k in rep.kills:
-            back = swarm.back_after(k.pop("when"), k["victim"]) if k.get("pid", 1) is not None else None
+            when = k.pop("when")
+            back = swarm.back_after(when, k["victim"]) if k.get("pid", 1) is not None else None
             k["back_s"] = round(back, 2) if back is not None else None
         rep.leftovers += swarm.leftovers()
         texts.append(swarm.text())

@@ -140,8 +140,11 @@ def finish(children: list[Child]) -> int:
     if late:
         log.warning("%s did not stop within %g s after the world finished", ", ".join(late), FINISH)
     shutdown(children)
-    failed = [f"{c.name} ({describe_exit(c.proc.returncode)})" for c in children
-              if c.proc is not None and c.proc.returncode not in (0, None) and c.name not in late]
+    ended = [c for c in children if c.proc is not None and c.proc.returncode not in (0, None) and c.name not in late]
+    killed_late = [f"{c.name} ({describe_exit(c.proc.returncode)})" for c in ended if killed(c.proc.returncode)]
+    if killed_late:  # the world's clean end means every result is on disk (a training's last checkpoint included)
+        log.warning("%s died after the world finished: nothing is lost", ", ".join(killed_late))
+    failed = [f"{c.name} ({describe_exit(c.proc.returncode)})" for c in ended if not killed(c.proc.returncode)]
     if failed:
         log.error("maic swarm: %s ended badly", ", ".join(failed))
         return 1
