@@ -8,7 +8,8 @@ runs `maic swarm --train ARGS --out OUT --restarts K` and, once training has beg
 first metrics row), kills one victim after each gap: the gaps are drawn uniformly from --gap, the
 victims from the world, the learner and the agents so that each role comes up (a seeded shuffle of
 them, repeated). `--whole-swarm-at T` instead SIGKILLs everything at once (the supervisor included)
-T s into training, then runs the same command with --resume. It prints a JSON report: the kills,
+T s into training, then runs `maic swarm --train --out OUT --restarts K --resume`: the folder alone
+says which run it continues. It prints a JSON report: the kills,
 the wall time, the batches run again (the world's journal) and the run's digest.
 
 `digest(folder)` is what an undisturbed and a disturbed run must share: every tensor of last.pt
@@ -254,7 +255,7 @@ def run(swarm_args: list[str], out: Path, plan: KillPlan | None = None, whole_sw
                 swarm.finish(30)
                 rep.leftovers += swarm.leftovers()
                 texts.append(swarm.text())
-                swarm = SwarmProcess(argv + ["--resume"], log)
+                swarm = SwarmProcess(["--train", "--out", str(out), "--restarts", str(restarts), "--resume"], log)
         for gap, victim in (plan.schedule() if plan is not None else []):
             time.sleep(gap)
             if swarm.proc.poll() is not None:

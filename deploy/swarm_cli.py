@@ -163,6 +163,10 @@ def cmd_swarm(args: argparse.Namespace) -> int:
 
     setup_logging("swarm")
     plan = plan_of(args)
+    if plan.mode == "train" and args.resume:  # the run the folder holds, as it was (deploy/run_folder.py)
+        from deploy.run_folder import resumed_plan
+
+        plan = resumed_plan(plan)
     graph = plan.train.load_graph()  # refuse a bad graph before anything starts
     if args.secure and plan.swarm.zenoh_config:
         raise ConfigError(f"--secure with --zenoh-config {plan.swarm.zenoh_config}: choose one (--secure builds the sessions itself)")

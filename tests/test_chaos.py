@@ -70,6 +70,7 @@ def test_seeded_kills_of_every_role_end_with_the_undisturbed_bits(reference, tmp
 
 
 def test_a_whole_swarm_sigkill_then_resume_ends_with_the_undisturbed_bits(reference, tmp_path):
+    """The resume is `maic swarm --train --out DIR --resume` alone: the run folder says which run it was."""
     out = tmp_path / "run"
     rep = chaos.run(ARGS, out, whole_swarm_at=2.0, timeout=300)
     _same(rep, out, reference)
@@ -98,16 +99,19 @@ def test_resume_refuses_a_foreign_or_corrupt_folder_in_one_line(reference, tmp_p
 
     run = tmp_path / "run"
     shutil.copytree(reference[0], run)
-    assert "--seed 0 there, 1 here" in refused(run, "--seed", "1")  # another run's folder
-    assert "--window 8 there, 4 here" in refused(run, "--window", "4")
+    assert "--seed 1, but the run there has 0" in refused(run, "--seed", "1")  # flags of another run
+    assert "--window 6, but the run there has 8" in refused(run, "--window", "6")
     (tmp_path / "empty").mkdir()
-    assert "no swarm run to continue" in refused(tmp_path / "empty")
-    trained = tmp_path / "trained"  # a `maic train` folder: a checkpoint, but not a swarm learner's
+    assert "no swarm run to continue there (no swarm_plan.json)" in refused(tmp_path / "empty")
+    trained = tmp_path / "trained"  # a checkpoint that is not a swarm learner's (`maic train` writes such)
     trained.mkdir()
     data = torch.load(run / "last.pt", weights_only=True)
     del data["swarm"]
     torch.save(data, trained / "last.pt")
+    shutil.copy(run / "swarm_plan.json", trained / "swarm_plan.json")
     assert "not a swarm learner's checkpoint" in refused(trained)
+    (trained / "swarm_plan.json").write_text("{")
+    assert "not a readable swarm plan" in refused(trained)
     lines = (run / "world_journal.jsonl").read_text().splitlines()
     (run / "world_journal.jsonl").write_text("\n".join(lines[:3] + ["{not json"] + lines[3:]) + "\n")
     assert "line 4 is corrupt" in refused(run)
