@@ -49,8 +49,9 @@ def add_commands(sub) -> None:
     _common(p)
     p.add_argument("--predictions", default="", help="--eval: write index,label,predicted for every test image")
     p.add_argument("--summary", default="", help="write the world's figures (accuracy, episodes/s, latencies) as JSON")
-    p.add_argument("--resume", action="store_true", help="--train: continue the run in --out (the learner from its last.pt, "
-                   "the world from its journal) exactly as it would have gone on; refused if --out holds no such run")
+    p.add_argument("--resume", action="store_true", help="--train: continue the run in --out exactly as it would have gone on "
+                   "(its options from --out's swarm_plan.json, the learner from its last.pt, the world from its journal); "
+                   "refused in one line if --out holds no such run or a flag names another run")
     p.add_argument("--secure", action="store_true",
                    help="secure mode with fresh keys (a temporary CA, unless --tls DIR names keys): every process a client "
                         "of the supervisor's router hub over mutual TLS, the graph enforced by its access control")
