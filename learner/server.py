@@ -89,7 +89,8 @@ class LearnerNode(BusNode):
         """The network `learner.train.prepare` would build for cfg (same seed, same initial weights)."""
         torch.manual_seed(cfg.seed)
         net = AgentNet(cfg.model_config(channels, height, width, classes))
-        (Path(cfg.out) / UPDATES).unlink(missing_ok=True)
+        for stale in (UPDATES, checkpoint.previous("last.pt").name):  # another run's: never a fallback of this one
+            (Path(cfg.out) / stale).unlink(missing_ok=True)
         return cls(cfg, swarm, graph, net, version=0, train=True, note="fresh weights")
 
     @classmethod

@@ -66,6 +66,7 @@ class Trainer:
         self.pending: deque[tuple[int, int]] = deque()  # (slot, batch id) run but not yet applied by the learner
         self._epoch: tuple[int, list[Batch]] = (-1, [])
         self._tries: dict[int, int] = {}  # rewinds to a slot whose update the learner could not apply
+        self._last_log = 0.0
         node.training = True
         node.on_trained = self._journal_slot
 
@@ -235,7 +236,7 @@ class Trainer:
 
     def _progress(self, slot: int, batch: Batch) -> None:
         now = time.monotonic()
-        if now - getattr(self, "_last_log", 0.0) <= 1.0:
+        if now - self._last_log <= 1.0:
             return
         self._last_log = now
         epoch, k = divmod(slot, self.per)
