@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-STARTED = re.compile(r"\[swarm\] started (world|learner|agent \d+) \(pid (\d+)\)")
+STARTED = re.compile(r"\[swarm\] started (world|learner|agent \d+|fork server) \(pid (\d+)\)")
 TRAINING = re.compile(r"\[world\] epoch 0 \(stage")  # the first metrics row: the swarm is up and training
 ROW = re.compile(r"\[world\] epoch \d+ \(stage")
 BACK = {  # the line that says the swarm is whole again after a kill of ...
@@ -152,7 +152,7 @@ class SwarmProcess:
         return pid
 
     def kill_all(self) -> list[int]:
-        """SIGKILL the supervisor and every child at once: a power cut, as far as the processes can tell."""
+        """SIGKILL the supervisor, its fork server and every child at once: a power cut, as far as they can tell."""
         with self._cond:
             pids = [self.proc.pid] + list(self.pids.values())
         for pid in pids:
