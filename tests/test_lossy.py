@@ -23,12 +23,14 @@ def test_fault_specs_parse_and_bad_ones_are_refused():
             faults.parse(bad)
 
 
-def test_config_refuses_loss_without_robust_consensus_and_a_wait():
+def test_config_refuses_loss_without_a_wait_or_with_plain_ratio_consensus():
     from agents.swarm_config import ConfigError, SwarmConfig
 
     SwarmConfig(faults="drop=0.1", robust=True, msg_wait=0.02).validate()
+    SwarmConfig(faults="drop=0.1", msg_wait=0.02).validate()  # exact consensus (the default) carries every record held
     SwarmConfig(faults="dup=0.1,delay=1ms").validate()  # nothing lost: plain consensus is fine
-    for cfg, flag in ((SwarmConfig(faults="drop=0.1", msg_wait=0.02), "--faults"), (SwarmConfig(faults="drop=0.1", robust=True), "--faults"),
+    for cfg, flag in ((SwarmConfig(faults="drop=0.1", msg_wait=0.02, consensus="ratio"), "--faults"),
+                      (SwarmConfig(faults="drop=0.1", robust=True), "--faults"),
                       (SwarmConfig(faults="drop=2"), "--faults"), (SwarmConfig(msg_wait=20.0), "--msg-wait"),
                       (SwarmConfig(msg_substitute="mean"), "--msg-substitute")):
         with pytest.raises(ConfigError, match=flag):
@@ -93,7 +95,7 @@ def test_a_lagging_neighbour_is_alive_though_its_old_rounds_and_late_messages_ar
     assert node.silent([1, 2]) == [1, 2]
     node.agreement.round_at = (0, 50)
     z = torch.zeros(4, 10, dtype=torch.float64)
-    old = {"sender": 1, "batch": 0, "round": 7, "sigma_y": z, "sigma_z": torch.ones(4, 1, dtype=torch.float64),
+    old = {"kind": "consensus", "sender": 1, "batch": 0, "round": 7, "sigma_y": z, "sigma_z": torch.ones(4, 1, dtype=torch.float64),
            "max": z, "min": z, "complete": False, "done": False, "converged": False, "spread": 1.0}
     with pytest.raises(WireError, match="older than round 50"):
         node.agreement.on_payload(old)

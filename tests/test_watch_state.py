@@ -64,6 +64,21 @@ def test_a_batch_becomes_one_episode_event_with_the_traced_values():
     assert [e["batch"] for e in state.flush() if e["type"] == "episode"] == [2]
 
 
+def test_an_outcome_that_overtakes_the_last_traces_is_shown_once_they_come():
+    """Traces travel DROP and batched: the outcome (and the results) can arrive first, e.g. when exact
+    consensus ends in one round; the batch waits for them instead of being passed over."""
+    state = WatchState(RUN, every=0.0)
+    for t in range(3):
+        state.apply("trace", digest("trace", trace(0, 5, t)))
+    state.apply("trace", digest("trace", trace(1, 5, 0)))
+    state.apply("outcome", {"batch": 5, "ok": True, "labels": [2, 0], "predicted": [2, 1]})
+    assert "episode" not in [e["type"] for e in state.flush()]  # agent 1's steps 1 and 2 are still on their way
+    for t in (1, 2):
+        state.apply("trace", digest("trace", trace(1, 5, t)))
+    assert [e["batch"] for e in state.flush() if e["type"] == "episode"] == [5]
+    assert "episode" not in [e["type"] for e in state.flush()]  # shown once
+
+
 def test_a_restarted_world_starts_the_figures_again_and_deaths_are_counted():
     state = WatchState(RUN, every=0.0)
     state.on_alive("world", 0, True)

@@ -234,9 +234,11 @@ class WatchState:
                     self.shown["t"] = now
                     self.shown_at = now
                     out.append(self.shown)
+                    # older ones are passed over; a newer one may still be waiting for its last traces (they
+                    # travel DROP and batched, and an outcome can overtake them: exact consensus ends in a round)
+                    self.ready = [x for x in self.ready if x > b]
                     break
-            self.ready = []
-        elif len(self.ready) > BATCHES:
+        if len(self.ready) > BATCHES:
             self.ready = self.ready[-BATCHES:]
         return out
 
