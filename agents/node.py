@@ -90,7 +90,8 @@ class AgentNode(BusNode):
         self.open({"msg": Pub(keys.agent_msg(run, i), express=True), "consensus": Pub(keys.agent_consensus(run, i), express=True),
                    "records": Pub(keys.agent_consensus(run, i), express=True),
                    "result": Pub(keys.agent_result(run, i)), "trajectory": Pub(keys.trajectory(run, i)),
-                   "trace": Pub(keys.agent_trace(run, i), drop=True), "rounds": Pub(keys.agent_rounds(run, i), drop=True)}, subs, session=session)
+                   "trace": Pub(keys.agent_trace(run, i), drop=True, express=True),
+                   "rounds": Pub(keys.agent_rounds(run, i), drop=True, express=True)}, subs, session=session)
 
     def _on_episodes(self, msg: dict) -> None:
         check_episodes(msg, self.n, self.net.cfg if self.net is not None else None)

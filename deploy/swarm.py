@@ -31,6 +31,7 @@ from pathlib import Path
 from agents.graph import Graph
 from deploy.lifecycle import Shutdown, install
 from agents.swarm_config import SwarmConfig
+from bus import keys
 from bus.node import BusNode
 from bus.session import close_session, free_port, open_session
 from deploy import capacity
@@ -197,6 +198,27 @@ def watcher(swarm: SwarmConfig, port: int, mode: str = "peer") -> Child:
     return child
 
 
+WATCH_WAIT = 30.0  # seconds --watch waits for its page's subscriptions before the swarm starts
+
+
+def wait_for_watcher(session, run: str, watch: Child) -> None:
+    """Start the swarm once `maic watch` listens (a publisher on an agent's trace key matches its subscriber),
+    so that the page sees the run from its first batch: agents trace a batch only while someone listens."""
+    pub = session.declare_publisher(keys.agent_trace(run, 0))
+    deadline = time.monotonic() + WATCH_WAIT
+    try:
+        while time.monotonic() < deadline and watch.running:
+            try:
+                if pub.matching_status.matching:
+                    return
+            except Exception:  # a Zenoh without matching status: start without waiting
+                return
+            time.sleep(0.05)
+        log.warning("maic watch is not listening after %g s: the swarm starts without it", WATCH_WAIT)
+    finally:
+        pub.undeclare()
+
+
 def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -> int:
     swarm = plan.swarm
     capacity.check(plan.train.agents, swarm.start, swarm.mode_for(plan.train.agents))  # before anything starts
@@ -227,6 +249,8 @@ def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -
         log.info("maic swarm: %s, %d agents on graph %s, run %r, %s", plan.mode, plan.train.agents, plan.train.graph,
                  swarm.run, where)
         watch = watcher(swarm, watch_port, swarm.mode_for(plan.train.agents)) if watch_port >= 0 else None
+        if watch is not None and session is not None:
+            wait_for_watcher(session, swarm.run, watch)
         try:
             rc = supervise(children(plan, path), swarm)
         finally:
