@@ -18,10 +18,10 @@ import sys
 import torch
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]  # the all-nodes reference form lives with the tests
+sys.path[:0] = [ROOT]
 
+from agents.consensus_all import mixing_matrix, ratio_consensus  # noqa: E402
 from agents.graph import Graph, builtin_graph  # noqa: E402
-from consensus_reference import mixing_matrix, ratio_consensus  # noqa: E402
 
 GRAPHS = (("complete", "complete"), ("ring", "ring"), ("directed_ring", "directed-ring"))  # (printed, built-in)
 

@@ -26,7 +26,7 @@ from swarm_eval import swarm_eval
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # tests/: consensus_reference.agree_over_bus
+sys.path[:0] = [str(ROOT)]
 DROPS = (0.0, 0.05, 0.1, 0.2, 0.3)
 GRAPHS = ("directed-ring", "complete")
 
@@ -43,7 +43,7 @@ def swarm_row(model: str, graph: str, images: int, extra: list[str]) -> dict:
 
 
 def consensus_row(graph_name: str, drop: float, msg_wait: float, seed: int) -> dict:
-    from consensus_reference import agree_over_bus
+    from agents.consensus_all import agree_over_bus
     from agents.graph import load_graph
     from agents.swarm_config import SwarmConfig
     from bus.session import free_port

@@ -27,7 +27,7 @@ from pathlib import Path
 from swarm_eval import swarm_eval
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # tests/: consensus_reference, the all-nodes consensus
+sys.path[:0] = [str(ROOT)]
 
 
 def make_checkpoint(path: Path, agents: int) -> Path:
@@ -57,7 +57,7 @@ def vectorized(ckpt: Path, agents: int, graph: str, images: int, episodes: int, 
     from agents.consensus import smallest_window
     from agents.data import load_dataset
     from agents.graph import load_graph
-    from consensus_reference import ratio_consensus
+    from agents.consensus_all import ratio_consensus
     from learner.checkpoint import load_model
     from learner.config import TrainConfig
     from learner.evaluate import eval_poses, evaluate
@@ -96,7 +96,7 @@ def consensus_rounds(agents: int, graph: str, tol: float = 1e-6) -> int:
 
     from agents.consensus import smallest_window
     from agents.graph import load_graph
-    from consensus_reference import ratio_consensus
+    from agents.consensus_all import ratio_consensus
 
     g = load_graph(graph, agents)
     q = torch.randn(agents, 64, 10, generator=torch.Generator().manual_seed(0), dtype=torch.float64)

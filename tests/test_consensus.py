@@ -1,6 +1,6 @@
 """Ratio consensus (agents/consensus.py): exact mean, stopping rule, node == all-nodes form, packet loss.
 
-The all-nodes form and the lockstep simulator are tests/consensus_reference.py.
+The all-nodes form and the lockstep simulator are agents/consensus_all.py.
 """
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agents.consensus import RatioConsensusNode, smallest_window
+from agents.consensus_all import ConsensusResult, make_nodes, mixing_matrix, nodes_result, ratio_consensus, run_lockstep
 from agents.graph import Graph, GraphError
-from consensus_reference import ConsensusResult, make_nodes, mixing_matrix, nodes_result, ratio_consensus, run_lockstep
 
 TOL = 1e-6
 

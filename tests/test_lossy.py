@@ -142,7 +142,7 @@ def consensus_under_loss(graph, q: torch.Tensor, spec: str, msg_wait: float = 0.
     msg_wait 0.05 s (was 0.01): with four agents' threads in one process, rounds that advance every 10 ms
     whatever arrived flood the one session, agents drift hundreds of rounds apart and deliveries stall
     (complete graph: 1–5 failures in 8 runs); at 0.05 none in 6 (2026-12-16)."""
-    from consensus_reference import agree_over_bus
+    from agents.consensus_all import agree_over_bus
     from agents.swarm_config import SwarmConfig
     from bus.session import free_port
 

@@ -334,7 +334,7 @@ def strong_digraphs(draw) -> Graph:
 @given(st.data())
 def test_consensus_over_the_bus_reaches_the_exact_average(data):
     """Agent nodes on random strongly connected digraphs, each in its own thread, over one Zenoh hub."""
-    from consensus_reference import agree_over_bus, ratio_consensus
+    from agents.consensus_all import agree_over_bus, ratio_consensus
     from agents.swarm_config import SwarmConfig
     from bus.session import free_port
 

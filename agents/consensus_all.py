@@ -1,12 +1,13 @@
-"""Reference forms of ratio consensus, for the tests and benchmarks only (docs/CONSENSUS.md).
+"""Every node at once: the graph's consensus simulated in one process, for tests, benchmarks and users testing a graph.
 
-An agent process runs agents/consensus.py's RatioConsensusNode and never sees the whole graph.
-To check it, the tests need what no agent can have: every node at once. `ratio_consensus` runs
-all n nodes as tensors with a leading node dimension, through the very update functions a node
-calls (so the floats can be compared bit for bit); `make_nodes` and `run_lockstep` drive n real
-nodes in lockstep, with an optional loss model; `mixing_matrix` is the round as a matrix, for
-checks and for the benchmarks' oracle; `agree_over_bus` runs every agent's own consensus
-(agents/agreement.py) in threads over one real Zenoh hub. Benchmarks import this file by putting tests/ on sys.path.
+An agent process runs agents/consensus.py's RatioConsensusNode and never sees the whole graph
+(docs/CONSENSUS.md). Checking a graph needs what no agent can have: every node at once.
+`ratio_consensus` runs all n nodes as tensors with a leading node dimension, through the very
+update functions a node calls (so the floats can be compared bit for bit, tests/test_consensus.py);
+`make_nodes` and `run_lockstep` drive n real nodes in lockstep, with an optional loss model;
+`nodes_result` gathers them; `mixing_matrix` is the round as a matrix, for checks and for the
+benchmarks' oracle; `agree_over_bus` runs every agent's own consensus driver (AgentNode.agreement,
+agents/agreement.py) in threads over one real Zenoh hub. No agent process imports this module.
 """
 from __future__ import annotations
 
