@@ -4,6 +4,11 @@ MNIST is found where the CLI looks for it ($MAIC_DATA_DIR, else the download cac
 ~/.cache/maic/data) and read with download=False: nothing is ever downloaded, and a test that
 needs MNIST fails, saying how to point at it, when it is absent (a skip would hide that the
 suite did not run).
+
+The swarm fixtures: `swarm` starts `maic swarm ...` in the background (tests/support/swarm.py) and
+checks that no process is left behind; `checkpoint` is one small trained checkpoint for the whole
+session; `test_set` the MNIST test set. Slow tests (processes, training) are marked `slow`:
+`python -m pytest -m "not slow"` is the quick tier.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import pytest
 import torch
 
 from agents.data import ImageSet, data_dir, load_dataset
+from support.swarm import Swarm, stop_all
 
 # One torch thread unless MAIC_TEST_THREADS says otherwise: the development machines have two
 # cores shared by several jobs, and two spinning OpenMP threads there run the training tests up to
@@ -62,3 +68,41 @@ def random_images(count: int, channels: int = 1, height: int = 12, width: int = 
 def make_images():
     """The factory random_images(count, channels, height, width, classes, seed): no dataset needed."""
     return random_images
+
+
+# ------------------------------------------------------------------------------------ swarms
+
+
+@pytest.fixture
+def swarm(tmp_path, mnist_dir):
+    """Start swarms with swarm(*args) (in tmp_path); every one is stopped at the end and must leave no process behind."""
+    started: list[Swarm] = []
+
+    def start(*args: str) -> Swarm:
+        s = Swarm(*args, cwd=tmp_path, data=mnist_dir)
+        started.append(s)
+        return s
+
+    yield start
+    orphans = stop_all(started)
+    assert not orphans, f"orphan processes {orphans}"
+
+
+@pytest.fixture(scope="session")
+def test_set(mnist_dir) -> ImageSet:
+    """The whole MNIST test set (10,000 images)."""
+    return load_dataset("mnist", False, mnist_dir, download=False)
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory, mnist_dir) -> Path:
+    """A small checkpoint of the core trainer (3 agents): some perception and a policy that moves.
+    One per session: every test that needs a trained throwaway checkpoint shares it (read-only)."""
+    from learner.config import TrainConfig
+    from learner.train import train
+
+    out = tmp_path_factory.mktemp("ckpt")
+    cfg = TrainConfig(agents=3, graph="complete", train_subset=512, test_subset=100, epochs_walk=1, epochs_policy=1,
+                      rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=str(mnist_dir), download=False, threads=1,
+                      out=str(out), progress=False)
+    return train(cfg)

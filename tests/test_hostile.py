@@ -20,7 +20,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from test_swarm import alive, read_predictions, swarm, test_set, vectorized  # noqa: F401 (fixtures)
+from support.swarm import read_predictions, vectorized
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "mnist-f4t7.pt"

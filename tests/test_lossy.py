@@ -9,7 +9,7 @@ import torch
 
 from bus import faults
 from bus.wire import Drops
-from test_swarm import alive, read_predictions, swarm, test_set, vectorized  # noqa: F401 (fixtures)
+from support.swarm import read_predictions, vectorized
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "mnist-f4t7.pt"
 

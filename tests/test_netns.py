@@ -37,7 +37,7 @@ def prefix(available):
 def expected(mnist_dir, available):
     from agents.data import load_dataset
     from learner.models import resolve_model
-    from test_swarm import vectorized
+    from support.swarm import vectorized
 
     test = load_dataset("mnist", False, mnist_dir, download=False)
     ev, *_ = vectorized(resolve_model("mnist-f4t7"), test, "complete", 2, COUNT)
@@ -46,7 +46,7 @@ def expected(mnist_dir, available):
 
 @pytest.mark.parametrize("mode", ["plain", "secure"])
 def test_a_swarm_across_namespaced_hosts_predicts_like_the_evaluator(mode, prefix, expected, tmp_path, capfd):
-    from test_swarm import read_predictions
+    from support.swarm import read_predictions
 
     pred = tmp_path / "pred.csv"
     argv = ["--eval", "mnist-f4t7", "--agents", "2", "--graph", "complete", "--test-subset", str(COUNT),

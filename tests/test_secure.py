@@ -25,8 +25,8 @@ import zenoh  # noqa: E402
 from bus.acl import access_control  # noqa: E402
 from bus.session import BusConfig, BusError, close_session, free_port, open_hub, open_session  # noqa: E402
 from deploy.keys import make_keys  # noqa: E402
-from test_swarm import read_predictions, swarm, test_set, vectorized  # noqa: E402,F401  (the Swarm fixtures)
-from watch_probe import poll_state  # noqa: E402
+from support.swarm import read_predictions, vectorized  # noqa: E402
+from support.watch_probe import poll_state  # noqa: E402
 
 RUN = "sec"
 RING4 = [[3], [0], [1], [2]]  # directed ring 0 -> 1 -> 2 -> 3 -> 0: agent i hears i-1 only

@@ -7,167 +7,23 @@ the world and the learner, talking over Zenoh on loopback.
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 import random
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agents.data import load_dataset
 from agents.graph import GraphError, Graph, load_graph
-from learner.evaluate import evaluate
+from support.swarm import Swarm, alive, read_predictions, vectorized
 
 TEST_IMAGES = 1000
-
-
-# ------------------------------------------------------------------------------------ helpers
-
-
-class Swarm:
-    """`maic swarm ...` in the background; its stderr lines kept with their arrival times."""
-
-    def __init__(self, *args: str, cwd: Path, data: Path):
-        env = {**os.environ, "MAIC_DATA_DIR": str(data), "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "swarm", *args], cwd=str(cwd), env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.lines: list[tuple[float, str]] = []
-        self.stdout = ""
-        self._cond = threading.Condition()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-        self._out_reader = threading.Thread(target=self._read_stdout, daemon=True)
-        self._out_reader.start()
-
-    def _read_stdout(self) -> None:
-        self.stdout = self.proc.stdout.read()
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            with self._cond:
-                self.lines.append((time.monotonic(), line.rstrip("\n")))
-                self._cond.notify_all()
-
-    def wait_line(self, pattern: str, timeout: float = 60.0, after: float = 0.0) -> tuple[float, re.Match]:
-        rx = re.compile(pattern)
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while True:
-                for when, line in self.lines:
-                    m = rx.search(line)
-                    if m and when >= after:
-                        return when, m
-                left = deadline - time.monotonic()
-                if left <= 0 or self.proc.poll() is not None and not self._reader.is_alive():
-                    raise AssertionError(f"no line matching {pattern!r}; output:\n{self.text()}")
-                self._cond.wait(min(left, 0.2))
-
-    def pid(self, name: str) -> int:
-        return int(self.wait_line(rf"started {name} \(pid (\d+)\)")[1].group(1))
-
-    def pids(self) -> list[int]:
-        return [int(m.group(1)) for _, line in list(self.lines) if (m := re.search(r"\(pid (\d+)\)", line))]
-
-    def finish(self, timeout: float = 120.0) -> int:
-        try:
-            self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            raise AssertionError(f"swarm still running after {timeout} s; output:\n{self.text()}")
-        self._reader.join(5)
-        self._out_reader.join(5)
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-    def text(self) -> str:
-        return "\n".join(line for _, line in list(self.lines))
-
-
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie is dead too
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-@pytest.fixture
-def swarm(tmp_path, mnist_dir):
-    """Start swarms with swarm(*args); every one is stopped at the end and must leave no process behind."""
-    started: list[Swarm] = []
-
-    def start(*args: str) -> Swarm:
-        s = Swarm(*args, cwd=tmp_path, data=mnist_dir)
-        started.append(s)
-        return s
-
-    yield start
-    for s in started:
-        s.kill()
-        deadline = time.monotonic() + 10
-        while any(alive(p) for p in s.pids()) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        left = [p for p in s.pids() if alive(p)]
-        for p in left:
-            os.kill(p, signal.SIGKILL)
-        assert not left, f"orphan processes {left}"
-
-
-def read_predictions(path: Path) -> tuple[list[int], list[int]]:
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
-    return [int(r["label"]) for r in rows], [int(r["predicted"]) for r in rows]
-
-
-@pytest.fixture(scope="module")
-def test_set(mnist_dir):
-    return load_dataset("mnist", False, mnist_dir, download=False)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, mnist_dir):
-    """A small checkpoint of the core trainer (3 agents): some perception and a policy that moves."""
-    from learner.config import TrainConfig
-    from learner.train import train
-
-    out = tmp_path_factory.mktemp("ckpt")
-    cfg = TrainConfig(agents=3, graph="complete", train_subset=512, test_subset=100, epochs_walk=1, epochs_policy=1,
-                      rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=str(mnist_dir), download=False, threads=1,
-                      out=str(out), progress=False)
-    return train(cfg)
-
-
-def vectorized(checkpoint: Path, test_set, graph: str, agents: int, count: int):
-    from learner.checkpoint import load_model
-    from learner.config import TrainConfig
-
-    net, data = load_model(checkpoint)
-    cfg = TrainConfig.from_dict(data["config"])
-    mix = load_graph(graph, agents).mix_matrix()
-    images, labels = test_set.images[:count], test_set.labels[:count]
-    ev = evaluate(net, images, labels, mix, cfg.world_config(), agents, "greedy", seed=0, communicate=cfg.communicate)
-    return ev, net, cfg, mix
 
 
 # -------------------------------------------------------------------------------- equivalence

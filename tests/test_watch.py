@@ -1,4 +1,4 @@
-"""`maic watch` in a real browser (headless Chromium over the DevTools protocol, tests/cdp.py).
+"""`maic watch` in a real browser (headless Chromium over the DevTools protocol, tests/support/cdp.py).
 
 A watcher started before the swarm, two swarms one after the other on the same hub (a restart):
 the page draws, for an episode batch of each, exactly the poses the agents published on the bus,
@@ -22,9 +22,9 @@ from bus import keys, wire
 from bus.session import BusConfig, close_session, free_port, open_session
 
 pytest.importorskip("aiohttp", reason="maic watch needs aiohttp (pip install 'maic[watch]')")
-import cdp  # noqa: E402 - tests/cdp.py, after the skip: it drives Chromium with aiohttp
-from test_swarm import read_predictions, vectorized  # noqa: E402
-from watch_probe import poll_state  # noqa: E402
+from support import cdp  # noqa: E402 - after the skip: it drives Chromium with aiohttp
+from support.swarm import Swarm, read_predictions, vectorized  # noqa: E402
+from support.watch_probe import poll_state  # noqa: E402
 if cdp.find() is None:
     pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
 
@@ -58,13 +58,16 @@ class Traces:
         return [[steps[t][r] for t in range(horizon)] for r in range(len(steps[0]))]
 
 
-def swarm(hub: str, graph: Path, data: Path, cwd: Path, *extra: str) -> str:
-    env = {**os.environ, "MAIC_DATA_DIR": str(data)}
-    out = subprocess.run([sys.executable, "-m", "deploy.cli", "swarm", "--eval", "mnist-f4t7", "--agents", "3",
-                          "--graph", str(graph), "--test-subset", "960", "--episodes", "32", "--hub", hub, "--run", RUN,
-                          *extra], cwd=cwd, env=env, capture_output=True, text=True, timeout=180)
-    assert out.returncode == 0, out.stderr
-    return out.stderr
+def eval_args(hub: str, graph: Path, *extra: str) -> tuple[str, ...]:
+    """The flags of a watched 3-agent evaluation on `hub` (started by the `swarm` fixture)."""
+    return ("--eval", "mnist-f4t7", "--agents", "3", "--graph", str(graph), "--test-subset", "960", "--episodes", "32",
+            "--hub", hub, "--run", RUN, *extra)
+
+
+def finished(s: Swarm) -> str:
+    """Wait for `s` to end (it must exit 0); its stderr."""
+    assert s.finish(timeout=180) == 0, s.text()
+    return s.text()
 
 
 async def drawn_episode(page, after: float) -> dict:
@@ -87,7 +90,7 @@ def check_against_bus(shown: dict, traces: Traces) -> None:
     assert sorted(map(tuple, shown["edges"])) == sorted(EDGES)
 
 
-def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path, mnist_dir):
+def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(swarm, tmp_path, mnist_dir, test_set):
     hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     graph = tmp_path / "g3.edgelist"
     graph.write_text("".join(f"{a} {b}\n" for a, b in EDGES))
@@ -102,8 +105,8 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
             async with cdp.Browser(f"http://127.0.0.1:{port}/") as page:
                 await page.wait_for("maicState.connected")
                 t0 = time.time()
-                await asyncio.get_running_loop().run_in_executor(None, swarm, hub, graph, mnist_dir, tmp_path,
-                                                                 "--predictions", str(tmp_path / "pred.csv"))
+                first_run = swarm(*eval_args(hub, graph, "--predictions", str(tmp_path / "pred.csv")))
+                await asyncio.get_running_loop().run_in_executor(None, finished, first_run)
                 first = await drawn_episode(page, t0)
                 check_against_bus(first, traces)
                 await page.wait_for("maicState.alive['world 0'] && !maicState.alive['world 0'].alive", 20)  # swarm 1 is over
@@ -113,7 +116,7 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
                 poller = threading.Thread(target=poll_state, args=(inner, stop, seen), daemon=True)
                 poller.start()
                 running = asyncio.get_running_loop().run_in_executor(
-                    None, swarm, hub, graph, mnist_dir, tmp_path, "--watch", "--watch-port", str(inner))
+                    None, finished, swarm(*eval_args(hub, graph, "--watch", "--watch-port", str(inner))))
                 second = await drawn_episode(page, t1)  # while swarm 2 runs
                 png = await page.screenshot()
                 err = await running
@@ -134,10 +137,9 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(tmp_path,
         _, err = watch.communicate(timeout=20)
     assert traces.drops.total == 0 and "dropped" not in err, err
     # watched and traced, the swarm still predicts exactly what the vectorized evaluator does
-    from agents.data import load_dataset
     from learner.models import resolve_model
 
-    ev, *_ = vectorized(resolve_model("mnist-f4t7"), load_dataset("mnist", False, mnist_dir, download=False), str(graph), 3, 960)
+    ev, *_ = vectorized(resolve_model("mnist-f4t7"), test_set, str(graph), 3, 960)
     assert read_predictions(tmp_path / "pred.csv")[1] == ev.predicted.tolist()
     shot = Path(os.environ.get("MAIC_WATCH_SCREENSHOT") or tmp_path / "watch.png")
     shot.write_bytes(out["png"])
