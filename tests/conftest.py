@@ -70,6 +70,20 @@ def make_images():
     return random_images
 
 
+# ------------------------------------------------------------------------------------ tiers
+
+PROCESS_FIXTURES = {"swarm", "checkpoint"}  # a test using one starts processes or trains: it must be marked slow
+
+
+def pytest_collection_modifyitems(config, items):
+    """Keep the quick tier (`-m "not slow"`) quick: a test that starts swarms or trains the shared checkpoint and
+    is not marked slow is a collection error, not a silent minute in the edit loop."""
+    unmarked = [item.nodeid for item in items
+                if PROCESS_FIXTURES & set(getattr(item, "fixturenames", ())) and item.get_closest_marker("slow") is None]
+    if unmarked:
+        raise pytest.UsageError(f"mark these @pytest.mark.slow (they use {sorted(PROCESS_FIXTURES)}): {unmarked}")
+
+
 # ------------------------------------------------------------------------------------ swarms
 
 

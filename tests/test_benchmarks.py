@@ -21,6 +21,7 @@ def _run(script: str, *args: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_paired_updates_times_maic_and_plain_alternately():
     row = _run("paired_updates.py", "--stage", "2", "--updates", "3")
     assert row["stage"] == 2 and row["updates"] == 3 and row["rollouts"] == 2
@@ -28,6 +29,7 @@ def test_paired_updates_times_maic_and_plain_alternately():
     assert row["speedup_over_plain_median"] == pytest.approx(row["plain_ms_median"] / row["maic_ms_median"], rel=0.01)
 
 
+@pytest.mark.slow
 def test_train_throughput_reports_the_run_it_measured():
     row = _run("train_throughput.py", "--stage", "1", "--policy-trains", "all", "--batches", "2", "--repeats", "2", "--plain",
                "--nproc", "2")
@@ -38,6 +40,7 @@ def test_train_throughput_reports_the_run_it_measured():
     assert row["speedup_per_block_pair"] > 0 and row["peak_matmul_gflop_s"] > 0
 
 
+@pytest.mark.slow
 def test_train_throughput_on_mnist_images_says_so(mnist_dir):
     row = _run("train_throughput.py", "--images", "mnist", "--data-dir", str(mnist_dir), "--batches", "2", "--repeats", "1")
     assert row["images"] == "mnist" and row["images_per_s"] > 0

@@ -155,6 +155,7 @@ def test_user_errors_are_one_line_and_exit_2(case, tmp_path, capsys):
     assert captured.out == ""
 
 
+@pytest.mark.slow
 def test_the_installed_command_reports_errors_without_a_traceback(tmp_path):
     exe = Path(sys.executable).with_name("maic")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "deploy.cli"]

@@ -6,6 +6,7 @@ same _known_walk with the decision cell on, which the eager tests of tests/test_
 """
 from __future__ import annotations
 
+import pytest
 import torch
 
 from agents import world
@@ -24,6 +25,7 @@ def _grads(net, loss):
     return {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
 
 
+@pytest.mark.slow
 def test_compiled_walk_matches_eager():
     torch.manual_seed(0)
     net = AgentNet(MODEL)

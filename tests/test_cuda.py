@@ -52,6 +52,7 @@ def test_a_rollout_on_cuda_matches_the_cpu(policy):
         assert (a.actions == b.actions.cpu()).float().mean().item() > 0.99
 
 
+@pytest.mark.slow
 def test_training_on_cuda_learns_and_its_checkpoint_evaluates_the_same_on_the_cpu(mnist_train, mnist_test, tmp_path):
     cfg = TrainConfig(agents=2, window=4, horizon=5, rollouts=2, batch_size=32, lr=3e-3, lr_policy=3e-3, reward="ce",
                       baseline=True, epochs_walk=2, epochs_policy=1, train_subset=2000, test_subset=500,
@@ -66,6 +67,7 @@ def test_training_on_cuda_learns_and_its_checkpoint_evaluates_the_same_on_the_cp
     assert abs(ev.accuracy - rows[-1]["test_greedy"]) <= 2 / 500  # a tie broken otherwise on one or two images
 
 
+@pytest.mark.slow
 def test_the_throughput_benchmark_runs_on_cuda():
     out = subprocess.run([sys.executable, "benchmarks/train_throughput.py", "--device", "cuda", "--batches", "3",
                           "--repeats", "1", "--rollouts", "4"], cwd=ROOT, capture_output=True, text=True, timeout=300)

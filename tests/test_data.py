@@ -236,6 +236,7 @@ def test_the_mnist_familys_class_names_are_torchvisions():
                             "kmnist": tuple(tvd.KMNIST.classes)}
 
 
+@pytest.mark.slow
 def test_loading_mnist_imports_no_torchvision(mnist_dir):
     """A world, learner or `maic train` process saves torchvision's ~3 s import (its models import torch._dynamo)."""
     code = ("import sys; from agents.data import load_dataset; s = load_dataset('mnist', False, sys.argv[1], False); "

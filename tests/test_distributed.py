@@ -51,6 +51,7 @@ def runs(tmp_path_factory, mnist_dir):
     return base, two
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["two", "resumed"])
 def test_two_processes_make_the_updates_of_one(runs, name):
     base, _ = runs
@@ -67,6 +68,7 @@ def test_two_processes_make_the_updates_of_one(runs, name):
         assert abs(x["train_accuracy"] - y["train_accuracy"]) < 1e-6
 
 
+@pytest.mark.slow
 def test_rank_zero_alone_reports_and_writes(runs):
     base, two = runs
     assert two.stdout.strip().splitlines() == [str(base / "two" / "last.pt")]  # one path, not one per process

@@ -76,6 +76,7 @@ def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
 # ------------------------------------------------------------------------- every experiment
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_smoke_run_writes_figures_and_table(name, data, runs):
     out = smoke(name, data, runs)
@@ -102,6 +103,7 @@ def test_smoke_run_writes_figures_and_table(name, data, runs):
         assert (out / "cells" / cell.name / "result.json").is_file()
 
 
+@pytest.mark.slow
 def test_sweep_grid_and_undefined_error_reduction(data, runs):
     _, rows = read_csv(smoke("sweep", data, runs) / "results.csv")
     sweep = get("sweep")
@@ -114,6 +116,7 @@ def test_sweep_grid_and_undefined_error_reduction(data, runs):
             assert r["error_reduction"] != "" or float(r["random_walk"]) == 100.0
 
 
+@pytest.mark.slow
 def test_agents_share_the_cells_where_the_graphs_coincide(data, runs):
     _, rows = read_csv(smoke("agents", data, runs) / "results.csv")
     cell = {(r["graph"], int(r["agents"])): r["cell"] for r in rows}
@@ -121,6 +124,7 @@ def test_agents_share_the_cells_where_the_graphs_coincide(data, runs):
     assert cell[("directed-ring", 3)] == "directed-ring_N3"
 
 
+@pytest.mark.slow
 def test_generalization_compares_fixed_and_range_trained_models(data, runs):
     out = smoke("generalization", data, runs)
     _, rows = read_csv(out / "results.csv")
@@ -137,6 +141,7 @@ def test_generalization_compares_fixed_and_range_trained_models(data, runs):
 # ----------------------------------------------------------------------------------- resume
 
 
+@pytest.mark.slow
 def test_resume_recomputes_only_the_missing_cell(data, runs, tmp_path):
     original = smoke("communication", data, runs)
     out = tmp_path / "communication"
@@ -167,6 +172,7 @@ def test_resume_recomputes_only_the_missing_cell(data, runs, tmp_path):
     assert strip(read_csv(out / "results.csv")[1]) == strip(read_csv(original / "results.csv")[1])
 
 
+@pytest.mark.slow
 def test_parallel_cells_give_the_sequential_results(data, runs, tmp_path, mnist_dir):
     """--jobs 2: two worker processes, each loading the data itself, train what one process trains."""
     sequential = smoke("communication", data, runs)
@@ -183,6 +189,7 @@ def test_parallel_cells_give_the_sequential_results(data, runs, tmp_path, mnist_
     assert run_experiment("communication", "smoke", out, data_dir=str(mnist_dir), jobs=2).skipped == outcome.computed
 
 
+@pytest.mark.slow
 def test_a_run_folder_refuses_other_settings(data, runs, tmp_path):
     out = tmp_path / "communication"
     shutil.copytree(smoke("communication", data, runs), out)
@@ -231,6 +238,7 @@ def test_error_reduction_and_tables(tmp_path):
     assert path.read_text().splitlines() == ["a,b", "x,12.3450", "y,"]
 
 
+@pytest.mark.slow
 def test_cli(tmp_path, capsys, monkeypatch, mnist_dir):
     from deploy.cli import main
 

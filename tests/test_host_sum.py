@@ -5,6 +5,7 @@ gradients both ways and write what they got; the checks run here.
 """
 from __future__ import annotations
 
+import pytest
 import torch
 
 import learner.host_sum as host_sum
@@ -56,6 +57,7 @@ def _run(tmp_path, private_shm: bool) -> list[dict]:
     return [torch.load(tmp_path / f"{r}.pt") for r in range(2)]
 
 
+@pytest.mark.slow
 def test_processes_of_one_host_sum_through_shared_memory(tmp_path):
     before = set(host_sum.SHM.glob("maic-sum-*"))
     got = _run(tmp_path, private_shm=False)
@@ -75,6 +77,7 @@ def test_processes_of_one_host_sum_through_shared_memory(tmp_path):
     assert set(host_sum.SHM.glob("maic-sum-*")) == before  # the buffers and probes are unlinked
 
 
+@pytest.mark.slow
 def test_processes_that_do_not_share_memory_fall_back_to_the_all_reduce(tmp_path):
     got = _run(tmp_path, private_shm=True)
     assert not got[0]["host"] and not got[1]["host"]

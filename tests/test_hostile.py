@@ -70,6 +70,7 @@ def drop_counts(text: str, who: str) -> dict[str, int]:
     return {k: int(v) for k, v in re.findall(r"([\w-]+): (\d+)", m[-1])} if m else {}
 
 
+@pytest.mark.slow
 def test_hostile_replays_and_broken_payloads_cost_no_batch(swarm, tmp_path, test_set):
     import zenoh
 

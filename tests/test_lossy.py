@@ -108,6 +108,7 @@ def _summary(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
+@pytest.mark.slow
 def test_at_zero_drop_duplicates_and_delays_change_no_prediction(swarm, tmp_path, test_set):
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     count = 320
@@ -120,6 +121,7 @@ def test_at_zero_drop_duplicates_and_delays_change_no_prediction(swarm, tmp_path
     assert "duplicated 0," not in s.text()  # the injector did duplicate
 
 
+@pytest.mark.slow
 def test_at_ten_percent_drop_every_episode_agrees_and_accuracy_holds(swarm, tmp_path, test_set):
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     count = 512

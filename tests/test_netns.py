@@ -44,6 +44,7 @@ def expected(mnist_dir, available):
     return test.labels[:COUNT].tolist(), ev.predicted.tolist()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["plain", "secure"])
 def test_a_swarm_across_namespaced_hosts_predicts_like_the_evaluator(mode, prefix, expected, tmp_path, capfd):
     from support.swarm import read_predictions

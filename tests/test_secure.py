@@ -250,6 +250,7 @@ def test_maic_keys_without_cryptography_says_what_to_install(tmp_path, capsys, m
 # ------------------------------------------------------------------------------- whole swarms
 
 
+@pytest.mark.slow
 def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_path, test_set):
     from learner.models import resolve_model
 
@@ -273,6 +274,7 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
     assert labels == test_set.labels[:count].tolist() and predicted == ev.predicted.tolist()
 
 
+@pytest.mark.slow
 def test_secure_swarm_trains(swarm, tmp_path):
     out, port = tmp_path / "run", free_port()
     s = swarm("--secure", "--train", "--agents", "2", "--graph", "complete", "--train-subset", "512", "--test-subset", "64",
@@ -316,6 +318,7 @@ def test_bad_secure_options_are_one_line_errors(flags, message, keys_dir, tmp_pa
     assert len(err) == 1 and message in err[0], err
 
 
+@pytest.mark.slow
 def test_maic_hub_serves_the_graph_alone_and_prints_its_acl(keys_dir, tmp_path, capsys):
     import subprocess
 

@@ -164,6 +164,7 @@ def test_resume_without_a_checkpoint_is_a_checkpoint_error(tmp_path):
 # ---------------------------------------------------------------------------------------------- learning
 
 
+@pytest.mark.slow
 def test_short_mnist_training_beats_chance_by_far(mnist_train, mnist_test, tmp_path):
     """Stage 1 only (random walks), N=2, f=4, T=7, on 3000 training images: > 50% test accuracy."""
     cfg = TrainConfig(agents=2, window=4, horizon=7, rollouts=2, batch_size=32, lr=3e-3, reward="ce",

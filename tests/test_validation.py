@@ -163,6 +163,7 @@ def _maic(*args, timeout=120):
     return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_world_on_a_taken_port_is_one_line(mnist_dir):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -174,6 +175,7 @@ def test_world_on_a_taken_port_is_one_line(mnist_dir):
     assert ".rs:" not in proc.stderr  # no Rust source locations
 
 
+@pytest.mark.slow
 def test_world_whose_agents_never_join_is_one_line(mnist_dir):
     from bus.session import free_port
 

@@ -28,6 +28,8 @@ from support.watch_probe import poll_state  # noqa: E402
 if cdp.find() is None:
     pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
 
+pytestmark = pytest.mark.slow  # a watcher, Chromium and two swarms
+
 RUN = "watched"
 EDGES = [(0, 1), (1, 2), (2, 0), (0, 2)]  # src -> dst: dst hears src
 
