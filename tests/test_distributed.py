@@ -1,8 +1,9 @@
 """Data-parallel training (learner/distributed.py): P processes give the updates of one.
 
 Each case runs the real command (`maic train --nproc 2`, spawned processes over gloo) against one
-process on the same data and seed, with a last batch of one image (so one process has an empty
-share), through both stages, and a resume in the middle.
+process (the same command, run in the test's own process) on the same data and seed, with a last
+batch of one image (so one process has an empty share), through both stages, and a resume in the
+middle.
 """
 from __future__ import annotations
 
@@ -43,8 +44,11 @@ def test_shares_cover_a_batch_once():
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, mnist_dir):
+    from deploy.cli import main
+
     base = tmp_path_factory.mktemp("dp")
-    maic_train(base / "one", "--epochs-walk", "2", data=mnist_dir)
+    # the reference, one process: the same command run here (in a subprocess it cost one more torch import, ~3 s)
+    assert main(["train", *ARGS, "--data-dir", str(mnist_dir), "--out", str(base / "one"), "--epochs-walk", "2"]) == 0
     two = maic_train(base / "two", "--epochs-walk", "2", "--nproc", "2", data=mnist_dir)
     maic_train(base / "resumed", "--epochs-walk", "1", "--epochs-policy", "0", "--nproc", "2", data=mnist_dir)
     maic_train(base / "resumed", "--epochs-walk", "2", "--nproc", "2", "--resume", data=mnist_dir)
