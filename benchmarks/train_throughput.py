@@ -12,7 +12,7 @@ timed blocks of --batches updates each, so a busy neighbour process inflates it 
 blocks alternated with maic's (speedup_over_plain: best block against best block;
 speedup_per_block_pair: the median over the pairs of neighbouring blocks);
 `--compile` runs the random walk through torch.compile (its compilation falls in the warm-up).
-The peak is a 2048² matmul on all the cores, measured after each of maic's blocks (the VM's speed
+The peak is a 2048² matmul (--peak-size) on all the cores, measured after each of maic's blocks (the VM's speed
 drifts within minutes): fraction_of_peak is maic's best block against the best peak;
 `--images mnist` trains on MNIST's own images (the data dir) instead of random ones, so that what
 depends on the content (uniform windows share a percept: learner/rollout.py) shows.
@@ -147,7 +147,7 @@ def flops_of(update) -> int:
 
 
 def measure(config: dict, stage: int, batches: int, repeats: int, out: dict, images: str = "random",
-            plain: bool = False) -> None:
+            plain: bool = False, peak_size: int = 2048) -> None:
     """In each process of the group (or alone): time maic's update; rank 0 fills `out`. With `plain`,
     rank 0 times the plain update between maic's blocks, alternated, on all the group's cores
     (threads × P; the other processes wait at a barrier meanwhile), so both see the same machine."""
@@ -177,7 +177,7 @@ def measure(config: dict, stage: int, batches: int, repeats: int, out: dict, ima
             torch.set_num_threads(all_cores)
             if reference is not None:
                 theirs.append(block(reference, batches))
-            peaks.append(peak_matmul_flops(reps=3, device=cfg.device))
+            peaks.append(peak_matmul_flops(peak_size, reps=3, device=cfg.device))
             torch.set_num_threads(max(1, cfg.threads))
         group.barrier()
     if not group.main:
@@ -203,6 +203,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed blocks; the best counts")
     parser.add_argument("--nproc", type=int, default=1, help="data-parallel processes (learner/distributed.py), --threads each")
     parser.add_argument("--plain", action="store_true", help="also time benchmarks/plain_reference.py in the same run")
+    parser.add_argument("--peak-size", type=int, default=2048,
+                        help="side of the square matmul that measures the peak (default 2048; the tests' toy runs take a smaller one)")
     parser.add_argument("--images", choices=IMAGES, default="random",
                         help="random images of MNIST's shape (no dataset), or MNIST's own (its blank border is shared)")
     args = parser.parse_args()
@@ -220,10 +222,11 @@ def main() -> None:
         import multiprocessing
 
         shared = multiprocessing.Manager().dict()
-        launch(args.nproc, measure, cfg.to_dict(), args.stage, args.batches, args.repeats, shared, args.images, args.plain)
+        launch(args.nproc, measure, cfg.to_dict(), args.stage, args.batches, args.repeats, shared, args.images, args.plain,
+               args.peak_size)
         out.update(dict(shared))
     else:
-        measure(cfg.to_dict(), args.stage, args.batches, args.repeats, out, args.images, args.plain)
+        measure(cfg.to_dict(), args.stage, args.batches, args.repeats, out, args.images, args.plain, args.peak_size)
     print(json.dumps(out))
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PEAK = "512"  # the peak's matmul side: 2048 (the default) took ~2.5 s of every toy run's few seconds of work
 TOY = ["--agents", "2", "--window", "4", "--horizon", "3", "--rollouts", "2", "--batch-size", "4", "--threads", "1"]
 
 
@@ -32,7 +33,7 @@ def test_paired_updates_times_maic_and_plain_alternately():
 @pytest.mark.slow
 def test_train_throughput_reports_the_run_it_measured():
     row = _run("train_throughput.py", "--stage", "1", "--policy-trains", "all", "--batches", "2", "--repeats", "2", "--plain",
-               "--nproc", "2")
+               "--nproc", "2", "--peak-size", PEAK)
     assert row["policy_trains"] == "all" and row["when"].endswith("UTC") and row["nproc"] == 2
     assert row["gradient_sum"] == "auto" and row["plain_threads"] == 2  # the plain update on both processes' cores
     assert row["images_per_s"] > 0 and row["plain_images_per_s"] > 0 and 0 < row["fraction_of_peak"] < 1
@@ -42,7 +43,8 @@ def test_train_throughput_reports_the_run_it_measured():
 
 @pytest.mark.slow
 def test_train_throughput_on_mnist_images_says_so(mnist_dir):
-    row = _run("train_throughput.py", "--images", "mnist", "--data-dir", str(mnist_dir), "--batches", "2", "--repeats", "1")
+    row = _run("train_throughput.py", "--images", "mnist", "--data-dir", str(mnist_dir), "--batches", "2", "--repeats", "1",
+               "--peak-size", PEAK)
     assert row["images"] == "mnist" and row["images_per_s"] > 0
 
 
