@@ -1,7 +1,8 @@
 """The gradient sum through shared memory (learner/host_sum.py) against gloo's all-reduce.
 
-Each case spawns two real processes (learner/distributed.launch, gloo) that sum vectors and
-gradients both ways and write what they got; the checks run here.
+Two real processes (learner/distributed.launch, gloo) sum vectors and gradients both ways and write
+what they got, first sharing one /dev/shm, then each with its own (as on two hosts): both cases in
+one launch (a launch costs two process start-ups); the checks run here.
 """
 from __future__ import annotations
 
@@ -52,15 +53,26 @@ def _sums(out: str, private_shm: bool) -> None:
     torch.save(got, f"{out}/{group.rank}.pt")
 
 
-def _run(tmp_path, private_shm: bool) -> list[dict]:
-    launch(2, _sums, str(tmp_path), private_shm)
-    return [torch.load(tmp_path / f"{r}.pt") for r in range(2)]
+def _both(out: str) -> None:
+    """One host's /dev/shm, then (the group already formed) each process its own."""
+    _sums(f"{out}/shared", private_shm=False)
+    _sums(f"{out}/private", private_shm=True)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> tuple[set, dict[str, list[dict]]]:
+    """(the shared-memory files before the launch, {"shared" | "private": what rank 0 and rank 1 got})."""
+    out = tmp_path_factory.mktemp("sums")
+    for case in ("shared", "private"):
+        (out / case).mkdir()
+    before = set(host_sum.SHM.glob("maic-sum-*"))
+    launch(2, _both, str(out))
+    return before, {case: [torch.load(out / case / f"{r}.pt") for r in range(2)] for case in ("shared", "private")}
 
 
 @pytest.mark.slow
-def test_processes_of_one_host_sum_through_shared_memory(tmp_path):
-    before = set(host_sum.SHM.glob("maic-sum-*"))
-    got = _run(tmp_path, private_shm=False)
+def test_processes_of_one_host_sum_through_shared_memory(runs):
+    before, got = runs[0], runs[1]["shared"]
     assert got[0]["host"] and got[1]["host"]
     for k in range(5):
         want = torch.arange(7, dtype=torch.float32) * (k + 1) * 2 + 100
@@ -78,8 +90,8 @@ def test_processes_of_one_host_sum_through_shared_memory(tmp_path):
 
 
 @pytest.mark.slow
-def test_processes_that_do_not_share_memory_fall_back_to_the_all_reduce(tmp_path):
-    got = _run(tmp_path, private_shm=True)
+def test_processes_that_do_not_share_memory_fall_back_to_the_all_reduce(runs):
+    got = runs[1]["private"]
     assert not got[0]["host"] and not got[1]["host"]
     a, b = _params(0), _params(1)
     assert torch.allclose(got[0]["grads_host"][0], a[0].grad + b[0].grad)  # "auto" still sums, over gloo
