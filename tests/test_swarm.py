@@ -2,12 +2,11 @@
 
 Equivalence with the vectorized evaluator, replay == the vectorized trainer's gradient, training
 raises accuracy, consensus over the bus, and faults: SIGKILL of an agent (with and without a
-restart), garbage on every key (during the directed ring's equivalence run), a learner restart. Each swarm is real: one OS process per agent,
+restart), garbage on every key, a learner restart. Each swarm is real: one OS process per agent,
 the world and the learner, talking over Zenoh on loopback.
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import random
@@ -33,20 +32,10 @@ TEST_IMAGES = 1000
 @pytest.mark.slow
 @pytest.mark.parametrize("graph", ["directed-ring", "complete"])
 def test_swarm_eval_predicts_like_the_vectorized_evaluator(graph, checkpoint, test_set, swarm, tmp_path):
-    """Every prediction equals the vectorized evaluator's. On the directed ring the same swarm also takes garbage
-    on every key from a plain Zenoh client (two independent checks, one swarm): every process drops and counts
-    it, and not one prediction changes."""
-    flooded = graph == "directed-ring"
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     s = swarm("--eval", str(checkpoint), "--agents", "3", "--graph", graph, "--test-subset", str(TEST_IMAGES),
-              "--predictions", str(pred_csv), "--summary", str(summary), *(["--run", "flood"] if flooded else []))
-    sent = {"n": 0}
-    if flooded:
-        with garbage_on_every_key(s, "flood", 3) as sent:
-            rc = s.finish(timeout=120)
-    else:
-        rc = s.finish()
-    assert rc == 0, s.text()
+              "--predictions", str(pred_csv), "--summary", str(summary))
+    assert s.finish() == 0, s.text()
     labels, predicted = read_predictions(pred_csv)
     ev, *_ = vectorized(checkpoint, test_set, graph, 3, TEST_IMAGES)
     assert labels == test_set.labels[:TEST_IMAGES].tolist()
@@ -55,64 +44,6 @@ def test_swarm_eval_predicts_like_the_vectorized_evaluator(graph, checkpoint, te
     fig = json.loads(summary.read_text())
     assert fig["failed_batches"] == 0 and fig["disagreements"] == 0 and fig["episodes"] == TEST_IMAGES
     assert abs(fig["accuracy"] - ev.accuracy) < 1e-9
-    if flooded:  # the garbage was sent, and dropped and counted by every process
-        assert sent["n"] > 1000
-        text = s.text()
-        for who in ("world", "learner", "agent 0", "agent 1", "agent 2"):
-            assert re.search(rf"\[{who}\] {who}: dropped ", text), f"{who} logged no drop counts"
-        assert "Traceback" not in text
-
-
-@contextlib.contextmanager
-def garbage_on_every_key(s: Swarm, run: str, n: int):
-    """From once agent 0 is up until the block ends, a plain Zenoh client on the swarm's hub sends garbage on every
-    data key of `run`: random bytes, truncated, wrong version, missing fields, another agent's message on an agent's
-    key, wrong shapes, another run's stop. Yields {"n": payloads sent so far}."""
-    import msgpack
-    import zenoh
-
-    from bus import keys, wire
-    from bus.session import BusConfig, close_session, open_session
-
-    hub = s.wait_line(r"hub (tcp/\S+)")[1].group(1)
-    session = open_session(BusConfig(hub=hub))
-    stop = threading.Event()
-    sent = {"n": 0}
-    rng = random.Random(0)
-    valid_msg = wire.encode("msg", run, 0, batch=0, step=0, message=torch.zeros(3, 12))
-
-    def payloads(key: str):
-        sender = keys.sender_of(key)
-        yield bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64)))  # garbage
-        yield valid_msg[: rng.randint(1, len(valid_msg) - 1)]  # truncated
-        yield msgpack.packb({"kind": "msg", "v": 99, "run": run, "sender": sender or 0})  # wrong version
-        yield msgpack.packb({"kind": "control", "v": 1, "run": run, "sender": 0, "batch": 0, "command": "stop"})  # missing field
-        if sender is not None:  # a well-formed message on another agent's key; one of the wrong shape on its own
-            yield wire.encode("msg", run, (sender + 1) % n, batch=0, step=0, message=torch.zeros(64, 12))
-            for b in range(12):
-                yield wire.encode("msg", run, sender, batch=b, step=0, message=torch.zeros(5, 3))
-        yield wire.encode("control", "other-run", 0, batch=0, command="stop", reason="")  # another run's stop
-
-    def flood():
-        pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
-                for k in keys.all_data_keys(run, n)]
-        while not stop.is_set():
-            for pub in pubs:
-                for p in payloads(str(pub.key_expr)):
-                    pub.put(p)
-                    sent["n"] += 1
-            time.sleep(0.02)
-
-    th = threading.Thread(target=flood, daemon=True)
-    try:
-        s.wait_line(rf"\[agent 0\] agent 0 of {n} up")
-        th.start()
-        yield sent
-    finally:
-        stop.set()
-        if th.is_alive():
-            th.join(5)
-        close_session(session)
 
 
 # -------------------------------------------------------------------------------- the replay
@@ -351,6 +282,67 @@ def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
     assert s.finish(timeout=30) == 130
     s.wait_line(r"interrupted: shutting the swarm down")
     assert not [p for p in s.pids() if alive(p)]
+
+
+@pytest.mark.slow
+def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm, tmp_path):
+    import msgpack
+    import zenoh
+
+    from bus import keys, wire
+    from bus.session import BusConfig, close_session, open_session
+
+    pred_csv = tmp_path / "pred.csv"
+    count, n = 640, 3
+    s = swarm("--eval", str(checkpoint), "--agents", str(n), "--graph", "directed-ring", "--test-subset", str(count),
+              "--predictions", str(pred_csv), "--run", "flood")
+    hub = s.wait_line(r"hub (tcp/\S+)")[1].group(1)
+    session = open_session(BusConfig(hub=hub))
+    stop = threading.Event()
+    sent = {"n": 0}
+    rng = random.Random(0)
+    valid_msg = wire.encode("msg", "flood", 0, batch=0, step=0, message=torch.zeros(3, 12))
+
+    def payloads(key: str):
+        sender = keys.sender_of(key)
+        yield bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64)))  # garbage
+        yield valid_msg[: rng.randint(1, len(valid_msg) - 1)]  # truncated
+        yield msgpack.packb({"kind": "msg", "v": 99, "run": "flood", "sender": sender or 0})  # wrong version
+        yield msgpack.packb({"kind": "control", "v": 1, "run": "flood", "sender": 0, "batch": 0, "command": "stop"})  # missing field
+        if sender is not None:  # a well-formed message on another agent's key; one of the wrong shape on its own
+            yield wire.encode("msg", "flood", (sender + 1) % n, batch=0, step=0, message=torch.zeros(64, 12))
+            for b in range(12):
+                yield wire.encode("msg", "flood", sender, batch=b, step=0, message=torch.zeros(5, 3))
+        yield wire.encode("control", "other-run", 0, batch=0, command="stop", reason="")  # another run's stop
+
+    def flood():
+        pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in keys.all_data_keys("flood", n)]
+        while not stop.is_set():
+            for pub in pubs:
+                for p in payloads(str(pub.key_expr)):
+                    pub.put(p)
+                    sent["n"] += 1
+            time.sleep(0.02)
+
+    s.wait_line(r"\[agent 0\] agent 0 of 3 up")
+    th = threading.Thread(target=flood, daemon=True)
+    th.start()
+    try:
+        rc = s.finish(timeout=120)
+    finally:
+        stop.set()
+        th.join(5)
+        close_session(session)
+    assert rc == 0, s.text()
+    assert sent["n"] > 1000
+    _, predicted = read_predictions(pred_csv)
+    ev, *_ = vectorized(checkpoint, test_set, "directed-ring", n, count)
+    assert predicted == ev.predicted.tolist()
+    text = s.text()
+    for who in ("world", "learner", "agent 0", "agent 1", "agent 2"):
+        assert re.search(rf"\[{who}\] {who}: dropped ", text), f"{who} logged no drop counts"
+    assert "Traceback" not in text
 
 
 @pytest.mark.slow
