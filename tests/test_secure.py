@@ -2,7 +2,8 @@
 
 The probes use bare Zenoh sessions holding the certificates of `maic keys` against the hub the
 swarm would open, so each rule is checked on its own in milliseconds; then one secure evaluation
-swarm (predictions identical to the vectorized evaluator) and one short secure training run.
+swarm (predictions identical to the vectorized evaluator) and one short secure training run (which
+also checks the learner's learning-rate schedule).
 Denials are silent (put() succeeds, nothing arrives), so every "nothing arrives" is measured after
 an allowed message sent later on the same path has arrived.
 """
@@ -25,7 +26,7 @@ import zenoh  # noqa: E402
 from bus.acl import access_control  # noqa: E402
 from bus.session import BusConfig, BusError, close_session, free_port, open_hub, open_session  # noqa: E402
 from deploy.keys import make_keys  # noqa: E402
-from support.swarm import read_predictions, vectorized  # noqa: E402
+from support.swarm import LR_SCHEDULE_FLAGS, check_lr_schedule, read_predictions, vectorized  # noqa: E402
 from support.watch_probe import poll_state  # noqa: E402
 
 RUN = "sec"
@@ -276,9 +277,12 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
 
 @pytest.mark.slow
 def test_secure_swarm_trains(swarm, tmp_path):
+    """A secure training swarm, watched; the same swarm checks the learner's learning-rate schedule (independent of
+    the transport: support.swarm.check_lr_schedule, which tests/test_swarm.py checks on a plain swarm where
+    cryptography is missing)."""
     out, port = tmp_path / "run", free_port()
-    s = swarm("--secure", "--train", "--agents", "2", "--graph", "complete", "--train-subset", "512", "--test-subset", "64",
-              "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--out", str(out),
+    s = swarm("--secure", "--train", "--agents", "2", "--graph", "complete", "--train-subset", "256", "--test-subset", "64",
+              "--rollouts", "2", *LR_SCHEDULE_FLAGS, "--reward", "ce", "--out", str(out),
               "--watch", "--watch-port", str(port), "--trace-every", "1")
     seen: dict[str, int] = {}
     stop = threading.Event()
@@ -293,11 +297,12 @@ def test_secure_swarm_trains(swarm, tmp_path):
     assert seen.get("status", 0) >= 2 and seen.get("outcome", 0) >= 1, seen
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
                     r"over (\d+) on-policy updates")[1]
-    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 2 * 512 // 64
+    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 3 * 256 // 64  # 3 epochs
     rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
     assert [r["stage"] for r in rows][-1] == 2
     keys = s.wait_line(r"mutual TLS with the keys of (\S+),")[1].group(1)
     assert not Path(keys).exists()  # the temporary keys of --secure are gone with the swarm
+    check_lr_schedule(out)
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -7,6 +7,7 @@ the world and the learner, talking over Zenoh on loopback.
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import random
@@ -21,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agents.graph import GraphError, Graph, load_graph
-from support.swarm import Swarm, alive, read_predictions, vectorized
+from support.swarm import LR_SCHEDULE_FLAGS, Swarm, alive, check_lr_schedule, read_predictions, vectorized
 
 TEST_IMAGES = 1000
 
@@ -155,25 +156,17 @@ def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_s
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("cryptography") is not None,
+                    reason="checked on tests/test_secure.py::test_secure_swarm_trains's swarm (one swarm fewer)")
 def test_the_swarms_learner_follows_the_trainers_learning_rate_schedule(swarm, tmp_path):
-    """--lr-schedule cosine: the learner sets each epoch's rate as the vectorized trainer does (the
-    checkpoint after each epoch holds the rate Adam used in it), and --policy-trains all reaches it."""
-    from learner.config import TrainConfig
-    from learner.schedule import learning_rate
-
+    """--lr-schedule cosine: the learner sets each epoch's rate as the vectorized trainer does, and --policy-trains
+    all reaches it (support.swarm.check_lr_schedule). Where cryptography is installed the secure training swarm
+    of tests/test_secure.py checks this too, and this swarm is not started."""
     out = tmp_path / "run"
     s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "256", "--test-subset", "100",
-              "--epochs-walk", "2", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.004", "--lr-policy", "0.002",
-              "--lr-schedule", "cosine", "--policy-trains", "all", "--reward", "ce", "--out", str(out))
+              "--rollouts", "2", *LR_SCHEDULE_FLAGS, "--reward", "ce", "--out", str(out))
     assert s.finish(timeout=150) == 0, s.text()
-    cfg = TrainConfig(epochs_walk=2, epochs_policy=1, lr=0.004, lr_policy=0.002, lr_schedule="cosine")
-    rates = [torch.load(out / f"epoch{e:03d}.pt", map_location="cpu", weights_only=True)["optimizer"]["param_groups"][0]["lr"]
-             for e in (1, 2)]
-    assert rates == [learning_rate(cfg, 0), learning_rate(cfg, 1)] == [0.004, 0.002]
-    last = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
-    assert last["stage"] == 2 and last["optimizer"]["param_groups"][0]["lr"] == learning_rate(cfg, 2) == 0.002
-    # stage 2 trained every module: the optimizer holds all of the network's parameters
-    assert len(last["optimizer"]["param_groups"][0]["params"]) == len(last["model"])
+    check_lr_schedule(out)
 
 
 # -------------------------------------------------------------------------------- consensus

@@ -128,3 +128,28 @@ def vectorized(checkpoint: Path, test_set, graph: str, agents: int, count: int):
     images, labels = test_set.images[:count], test_set.labels[:count]
     ev = evaluate(net, images, labels, mix, cfg.world_config(), agents, "greedy", seed=0, communicate=cfg.communicate)
     return ev, net, cfg, mix
+
+
+# The learning-rate schedule of a swarm's learner, checked on a training swarm that passes these flags (2 walk
+# epochs and 1 policy epoch): tests/test_secure.py's training swarm where cryptography is installed, else
+# tests/test_swarm.py's own (one swarm fewer per run: the schedule and the transport are independent).
+LR_SCHEDULE_FLAGS = ("--epochs-walk", "2", "--epochs-policy", "1", "--lr", "0.004", "--lr-policy", "0.002",
+                     "--lr-schedule", "cosine", "--policy-trains", "all")
+
+
+def check_lr_schedule(out: Path) -> None:
+    """--lr-schedule cosine: the learner set each epoch's rate as the vectorized trainer does (the checkpoint after
+    each epoch holds the rate Adam used in it), and --policy-trains all reached it (stage 2 trained every module)."""
+    import torch
+
+    from learner.config import TrainConfig
+    from learner.schedule import learning_rate
+
+    cfg = TrainConfig(epochs_walk=2, epochs_policy=1, lr=0.004, lr_policy=0.002, lr_schedule="cosine")
+    rates = [torch.load(out / f"epoch{e:03d}.pt", map_location="cpu", weights_only=True)["optimizer"]["param_groups"][0]["lr"]
+             for e in (1, 2)]
+    assert rates == [learning_rate(cfg, 0), learning_rate(cfg, 1)] == [0.004, 0.002]
+    last = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    assert last["stage"] == 2 and last["optimizer"]["param_groups"][0]["lr"] == learning_rate(cfg, 2) == 0.002
+    # stage 2 trained every module: the optimizer holds all of the network's parameters
+    assert len(last["optimizer"]["param_groups"][0]["params"]) == len(last["model"])
