@@ -229,6 +229,17 @@ def test_quick_fits_half_an_hour_and_paper_is_the_papers_protocol():
             assert cell.cfg.rollouts == module.PAPER_ROLLOUTS and cell.cfg.reward == common.recommended().reward
 
 
+def test_knn_accuracy_of_separated_and_of_mixed_points():
+    from deploy.experiments.embed import knn_accuracy  # (tsne: in the messages smoke run; sklearn imports in ~2 s)
+
+    labels = torch.arange(4).repeat_interleave(6)
+    apart = torch.randn(24, 5, generator=torch.Generator().manual_seed(0)) * 0.01 + 10 * labels[:, None].float()
+    assert knn_accuracy(apart, labels) == 1.0  # every neighbour is of the point's own class
+    line = torch.zeros(24, 5) + torch.arange(24.0)[:, None]  # points on a line, classes alternating along it
+    assert knn_accuracy(line, torch.arange(24) % 2) == 0.0  # 3 of the 5 nearest are of the other class
+    assert knn_accuracy(apart[:1], labels[:1]) != knn_accuracy(apart[:1], labels[:1])  # nan: no neighbour
+
+
 def test_error_reduction_and_tables(tmp_path):
     assert common.error_reduction(0.8, 0.9) == pytest.approx(0.5)
     assert common.error_reduction(1.0, 1.0) is None

@@ -96,3 +96,23 @@ def test_processes_that_do_not_share_memory_fall_back_to_the_all_reduce(runs):
     a, b = _params(0), _params(1)
     assert torch.allclose(got[0]["grads_host"][0], a[0].grad + b[0].grad)  # "auto" still sums, over gloo
     assert "do not share /dev/shm" in got[0]["insist"] and "do not share /dev/shm" in got[1]["insist"]
+
+
+def test_one_process_sums_to_its_own_rows_and_leaves_no_file(tmp_path):
+    """The unit level in this process (the quick tier): a group of one, over a file store; the sums are the rows."""
+    import torch.distributed as dist
+
+    before = set(host_sum.SHM.glob("maic-sum-*"))
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1)
+    try:
+        host = host_sum.HostSum.join(0, 1)
+        assert host is not None
+        for k in range(3):  # more calls than buffers: the two buffers alternate
+            v = torch.arange(7, dtype=torch.float32) * (k + 1)
+            host.row(7).copy_(v)
+            assert torch.equal(host.sum(), v)
+        host.row(3).copy_(torch.full((3,), 2.0))  # another size: a new buffer
+        assert torch.equal(host.sum(), torch.full((3,), 2.0)) and host.maps == 2
+    finally:
+        dist.destroy_process_group()
+    assert set(host_sum.SHM.glob("maic-sum-*")) == before  # the buffers and the probe are unlinked

@@ -323,10 +323,7 @@ def test_bad_secure_options_are_one_line_errors(flags, message, keys_dir, tmp_pa
     assert len(err) == 1 and message in err[0], err
 
 
-@pytest.mark.slow
-def test_maic_hub_serves_the_graph_alone_and_prints_its_acl(keys_dir, tmp_path, capsys):
-    import subprocess
-
+def test_maic_hub_prints_its_acl(capsys):
     from deploy.cli import main
 
     assert main(["hub", "--print-acl", "--agents", "3", "--graph", "directed-ring", "--run", "x"]) == 0
@@ -335,6 +332,11 @@ def test_maic_hub_serves_the_graph_alone_and_prints_its_acl(keys_dir, tmp_path, 
     heard = rules["agent-1-data"]["key_exprs"]
     assert "maic/x/agent/0/msg" in heard and not any(k.startswith("maic/x/agent/2/") for k in heard)
     assert acl["default_permission"] == "deny" and {"cert_common_names": ["agent-1"], "id": "agent-1-cert"} in acl["subjects"]
+
+
+@pytest.mark.slow
+def test_maic_hub_serves_the_graph_alone(keys_dir, tmp_path):
+    import subprocess
 
     endpoint = f"tls/127.0.0.1:{free_port()}"
     hub = subprocess.Popen([sys.executable, "-m", "deploy.cli", "hub", "--agents", "4", "--graph", "directed-ring", "--run", RUN,

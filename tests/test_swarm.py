@@ -225,6 +225,22 @@ def test_range_training_is_refused_by_the_swarm(capsys):
     assert "maic: error: --horizon-min/--agents-min" in err and "maic train" in err and "started" not in err
 
 
+def test_the_swarm_plan_round_trips_and_other_files_are_refused(tmp_path):
+    """deploy/plan.py: what the supervisor writes, every child reads back field for field; anything else is a ValueError."""
+    from agents.swarm_config import SwarmConfig
+    from deploy.plan import SwarmPlan
+    from learner.config import TrainConfig
+
+    plan = SwarmPlan("eval", TrainConfig(agents=3, window=8), SwarmConfig(run="p", tol=1e-5), checkpoint="c.pt",
+                     predictions="p.csv", summary="s.json")
+    assert SwarmPlan.read(plan.write(tmp_path / "run" / "swarm_plan.json")) == plan
+    for name, text, why in (("text", "not json", "not a readable swarm plan"), ("other", '{"format": "x", "version": 1}', "not a"),
+                            ("mode", plan.to_json().replace('"eval"', '"sing"', 1), "mode 'sing'")):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=why):
+            SwarmPlan.read(tmp_path / name)
+
+
 # ------------------------------------------------------------------------------------ faults
 
 
