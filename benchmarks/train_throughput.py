@@ -204,7 +204,7 @@ def main() -> None:
     parser.add_argument("--nproc", type=int, default=1, help="data-parallel processes (learner/distributed.py), --threads each")
     parser.add_argument("--plain", action="store_true", help="also time benchmarks/plain_reference.py in the same run")
     parser.add_argument("--peak-size", type=int, default=2048,
-                        help="side of the square matmul that measures the peak (default 2048; the tests' toy runs take a smaller one)")
+                        help="side of the square matmul that measures the peak (default 2048; the tests' toy runs: 512)")
     parser.add_argument("--images", choices=IMAGES, default="random",
                         help="random images of MNIST's shape (no dataset), or MNIST's own (its blank border is shared)")
     args = parser.parse_args()

@@ -234,7 +234,8 @@ def test_the_swarm_plan_round_trips_and_other_files_are_refused(tmp_path):
     plan = SwarmPlan("eval", TrainConfig(agents=3, window=8), SwarmConfig(run="p", tol=1e-5), checkpoint="c.pt",
                      predictions="p.csv", summary="s.json")
     assert SwarmPlan.read(plan.write(tmp_path / "run" / "swarm_plan.json")) == plan
-    for name, text, why in (("text", "not json", "not a readable swarm plan"), ("other", '{"format": "x", "version": 1}', "not a"),
+    for name, text, why in (("text", "not json", "not a readable swarm plan"),
+                            ("other", '{"format": "x", "version": 1}', "not a maic-swarm-plan v1 file"),
                             ("mode", plan.to_json().replace('"eval"', '"sing"', 1), "mode 'sing'")):
         (tmp_path / name).write_text(text)
         with pytest.raises(ValueError, match=why):
