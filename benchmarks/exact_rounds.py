@@ -30,12 +30,12 @@ import time
 import torch
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]  # the all-nodes drivers live with the tests
+sys.path[:0] = [ROOT]
 
 from agents.graph import Graph, builtin_graph  # noqa: E402
 from bus.wire import encode  # noqa: E402
 from consensus_reference import ratio_consensus  # noqa: E402
-from exact_reference import Faults, make_exact_nodes, run_exact  # noqa: E402
+from agents.exact_all import Faults, make_exact_nodes, run_exact  # noqa: E402
 
 SIZES = (2, 8, 16, 32, 64, 128, 256)
 ROWS, CLASSES = 64, 10  # what the bytes are for: G episodes of a batch × M classes

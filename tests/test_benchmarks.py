@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PEAK = "512"  # the peak's matmul side: 2048 (the default) took ~2.5 s of every toy run's few seconds of work
 TOY = ["--agents", "2", "--window", "4", "--horizon", "3", "--rollouts", "2", "--batch-size", "4", "--threads", "1"]
 
 
@@ -21,6 +22,7 @@ def _run(script: str, *args: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_paired_updates_times_maic_and_plain_alternately():
     row = _run("paired_updates.py", "--stage", "2", "--updates", "3")
     assert row["stage"] == 2 and row["updates"] == 3 and row["rollouts"] == 2
@@ -31,9 +33,10 @@ def test_paired_updates_times_maic_and_plain_alternately():
     assert cpu["clock"] == "cpu" and cpu["policy_trains"] == "all" and cpu["maic_ms_median"] > 0
 
 
+@pytest.mark.slow
 def test_train_throughput_reports_the_run_it_measured():
     row = _run("train_throughput.py", "--stage", "1", "--policy-trains", "all", "--batches", "2", "--repeats", "2", "--plain",
-               "--nproc", "2")
+               "--nproc", "2", "--peak-size", PEAK)
     assert row["policy_trains"] == "all" and row["when"].endswith("UTC") and row["nproc"] == 2
     assert row["gradient_sum"] == "auto" and row["plain_threads"] == 2  # the plain update on both processes' cores
     assert row["images_per_s"] > 0 and row["plain_images_per_s"] > 0 and 0 < row["fraction_of_peak"] < 1
@@ -41,8 +44,10 @@ def test_train_throughput_reports_the_run_it_measured():
     assert row["speedup_per_block_pair"] > 0 and row["peak_matmul_gflop_s"] > 0
 
 
+@pytest.mark.slow
 def test_train_throughput_on_mnist_images_says_so(mnist_dir):
-    row = _run("train_throughput.py", "--images", "mnist", "--data-dir", str(mnist_dir), "--batches", "2", "--repeats", "1")
+    row = _run("train_throughput.py", "--images", "mnist", "--data-dir", str(mnist_dir), "--batches", "2", "--repeats", "1",
+               "--peak-size", PEAK)
     assert row["images"] == "mnist" and row["images_per_s"] > 0
 
 

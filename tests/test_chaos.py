@@ -41,7 +41,7 @@ def env(mnist_dir):
 
 
 @pytest.fixture(scope="module")
-def reference(env, tmp_path_factory):
+def undisturbed(env, tmp_path_factory):
     """The same training undisturbed: its folder and digest."""
     out = tmp_path_factory.mktemp("undisturbed") / "run"
     rep = chaos.run(ARGS, out, timeout=300)
@@ -51,29 +51,31 @@ def reference(env, tmp_path_factory):
     return out, d
 
 
-def _same(rep: chaos.Report, out: Path, reference) -> None:
+def _same(rep: chaos.Report, out: Path, undisturbed) -> None:
     assert rep.rc == 0, rep.text[-4000:]
     assert not rep.leftovers, f"processes left behind: {rep.leftovers}"
     assert rep.mismatches == 0  # every batch run again gave the result of its first run
-    assert chaos.differences(reference[1], chaos.digest(out)) == []
+    assert chaos.differences(undisturbed[1], chaos.digest(out)) == []
 
 
-def test_seeded_kills_of_every_role_end_with_the_undisturbed_bits(reference, tmp_path):
+@pytest.mark.slow
+def test_seeded_kills_of_every_role_end_with_the_undisturbed_bits(undisturbed, tmp_path):
     out = tmp_path / "run"
     plan = chaos.KillPlan(seed=3, kills=6, agents=2, gap=(0.6, 1.5))
     rep = chaos.run(ARGS, out, plan, timeout=300)
-    _same(rep, out, reference)
+    _same(rep, out, undisturbed)
     landed = {k["victim"] for k in rep.kills if k["pid"] is not None}
     assert {"world", "learner", "agent 0", "agent 1"} <= landed, rep.kills
     assert rep.world_starts >= 2 and rep.reruns >= 1  # the world came back; batches ran again, with the same results
     assert "the learner restarted at weights version" in rep.text and "Traceback" not in rep.text
 
 
-def test_a_whole_swarm_sigkill_then_resume_ends_with_the_undisturbed_bits(reference, tmp_path):
+@pytest.mark.slow
+def test_a_whole_swarm_sigkill_then_resume_ends_with_the_undisturbed_bits(undisturbed, tmp_path):
     """The resume is `maic swarm --train --out DIR --resume` alone: the run folder says which run it was."""
     out = tmp_path / "run"
     rep = chaos.run(ARGS, out, whole_swarm_at=2.0, timeout=300)
-    _same(rep, out, reference)
+    _same(rep, out, undisturbed)
     assert [k["victim"] for k in rep.kills] == ["everything"]
     assert "maic swarm: resuming last.pt at version" in rep.text
 
@@ -86,7 +88,8 @@ def _tree(folder: Path) -> dict[str, str]:
             if p.is_file()}
 
 
-def test_resume_refuses_a_foreign_or_corrupt_folder_in_one_line(reference, tmp_path, capsys):
+@pytest.mark.slow
+def test_resume_refuses_a_foreign_or_corrupt_folder_in_one_line(undisturbed, tmp_path, capsys):
     from deploy.cli import main
 
     def refused(folder: Path, *extra: str) -> str:
@@ -98,7 +101,7 @@ def test_resume_refuses_a_foreign_or_corrupt_folder_in_one_line(reference, tmp_p
         return err[0]
 
     run = tmp_path / "run"
-    shutil.copytree(reference[0], run)
+    shutil.copytree(undisturbed[0], run)
     assert "--seed 1, but the run there has 0" in refused(run, "--seed", "1")  # flags of another run
     assert "--window 6, but the run there has 8" in refused(run, "--window", "6")
     (tmp_path / "empty").mkdir()
@@ -115,7 +118,7 @@ def test_resume_refuses_a_foreign_or_corrupt_folder_in_one_line(reference, tmp_p
     lines = (run / "world_journal.jsonl").read_text().splitlines()
     (run / "world_journal.jsonl").write_text("\n".join(lines[:3] + ["{not json"] + lines[3:]) + "\n")
     assert "line 4 is corrupt" in refused(run)
-    shutil.copy(reference[0] / "world_journal.jsonl", run / "world_journal.jsonl")
+    shutil.copy(undisturbed[0] / "world_journal.jsonl", run / "world_journal.jsonl")
     for name in ("last.pt", "last.prev.pt"):  # both checkpoints truncated: nothing to resume from
         (run / name).write_bytes((run / name).read_bytes()[:1000])
     assert "not a readable maic checkpoint" in refused(run)

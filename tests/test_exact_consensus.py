@@ -1,7 +1,7 @@
 """Exact consensus (agents/exact_consensus.py): the evaluator's bits, rounds within the diameter,
 faults that change nothing, lossy links, the receive() checks, the payload's size.
 
-The all-nodes drivers and the fault injector are tests/exact_reference.py.
+The all-nodes drivers and the fault injector are agents/exact_all.py.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from agents.exact_consensus import FLAGS, ExactConsensusNode, payload_bytes, same_bits, stack_records, team_mean, team_of
 from agents.graph import Graph, load_graph
 from bus.wire import encode_tensor
-from exact_reference import Faults, in_eccentricity, make_exact_nodes, run_exact
+from agents.exact_all import Faults, in_eccentricity, make_exact_nodes, run_exact
 
 
 def G(n, edges):

@@ -20,7 +20,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from test_swarm import alive, read_predictions, swarm, test_set, vectorized  # noqa: F401 (fixtures)
+from support.swarm import read_predictions, vectorized
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "mnist-f4t7.pt"
@@ -70,6 +70,7 @@ def drop_counts(text: str, who: str) -> dict[str, int]:
     return {k: int(v) for k, v in re.findall(r"([\w-]+): (\d+)", m[-1])} if m else {}
 
 
+@pytest.mark.slow
 def test_hostile_replays_and_broken_payloads_cost_no_batch(swarm, tmp_path, test_set):
     import zenoh
 

@@ -9,7 +9,7 @@ import torch
 
 from bus import faults
 from bus.wire import Drops
-from test_swarm import alive, read_predictions, swarm, test_set, vectorized  # noqa: F401 (fixtures)
+from support.swarm import read_predictions, vectorized
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "mnist-f4t7.pt"
 
@@ -110,6 +110,7 @@ def _summary(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
+@pytest.mark.slow
 def test_at_zero_drop_duplicates_and_delays_change_no_prediction(swarm, tmp_path, test_set):
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     count = 320
@@ -122,6 +123,7 @@ def test_at_zero_drop_duplicates_and_delays_change_no_prediction(swarm, tmp_path
     assert "duplicated 0," not in s.text()  # the injector did duplicate
 
 
+@pytest.mark.slow
 def test_at_ten_percent_drop_every_episode_agrees_and_accuracy_holds(swarm, tmp_path, test_set):
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     count = 512
@@ -144,7 +146,7 @@ def consensus_under_loss(graph, q: torch.Tensor, spec: str, msg_wait: float = 0.
     msg_wait 0.05 s (was 0.01): with four agents' threads in one process, rounds that advance every 10 ms
     whatever arrived flood the one session, agents drift hundreds of rounds apart and deliveries stall
     (complete graph: 1–5 failures in 8 runs); at 0.05 none in 6 (2026-12-16)."""
-    from consensus_reference import agree_over_bus
+    from agents.consensus_all import agree_over_bus
     from agents.swarm_config import SwarmConfig
     from bus.session import free_port
 

@@ -37,16 +37,17 @@ def prefix(available):
 def expected(mnist_dir, available):
     from agents.data import load_dataset
     from learner.models import resolve_model
-    from test_swarm import vectorized
+    from support.swarm import vectorized
 
     test = load_dataset("mnist", False, mnist_dir, download=False)
     ev, *_ = vectorized(resolve_model("mnist-f4t7"), test, "complete", 2, COUNT)
     return test.labels[:COUNT].tolist(), ev.predicted.tolist()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["plain", "secure"])
 def test_a_swarm_across_namespaced_hosts_predicts_like_the_evaluator(mode, prefix, expected, tmp_path, capfd):
-    from test_swarm import read_predictions
+    from support.swarm import read_predictions
 
     pred = tmp_path / "pred.csv"
     argv = ["--eval", "mnist-f4t7", "--agents", "2", "--graph", "complete", "--test-subset", str(COUNT),
@@ -76,6 +77,7 @@ def test_the_namespaces_are_deleted_when_the_run_fails(prefix, tmp_path):
     assert not netns.leftovers(prefix)
 
 
+@pytest.mark.slow
 def test_a_training_across_namespaced_hosts_survives_a_kill_of_each_role_restarted_by_hand(prefix, tmp_path, capfd):
     """`maic world`, `maic learner` and `maic agent` on their own hosts, each SIGKILLed once mid-training and
     restarted by hand with an operator's command (`--resume` for the world and the learner): the run ends

@@ -37,19 +37,30 @@ def trainer_batches(cfg, images, monkeypatch) -> list[tuple]:
 
 
 def world_batches(cfg, images, tmp_path) -> list[tuple]:
-    """What the world process publishes, per batch (the bus replaced by a recorder)."""
+    """What the world's training loop (learner/world_train.py) publishes, per slot: the bus replaced by a recorder
+    and the learner by one that applies every slot at once."""
+    from learner.journal import Journal
+    from learner.world_train import Trainer
+
     node = WorldNode(cfg.agents, images.classes, cfg.world_config(), _swarm())
     seen = []
     Result = namedtuple("Result", "batch classes")
 
     def run_batch(spec):
         seen.append((spec.images.clone(), spec.poses0.clone(), spec.policy, spec.stage))
-        return Result(len(seen), torch.zeros(spec.poses0.shape[0] * spec.poses0.shape[1], dtype=torch.long))
+        res = Result(len(seen), torch.zeros(spec.poses0.shape[0] * spec.poses0.shape[1], dtype=torch.long))
+        node.on_trained(spec, res)
+        node.version = spec.slot + 1  # applied
+        return res
 
     node.run_batch = run_batch
-    node._catch_up = lambda pending, everything=False: pending.clear()
+    node.version = 0  # a fresh learner
+    node.sync_learner = lambda: {"version": node.version, "note": ""}
     node.evaluate = lambda *a, **k: (0.0, None)
-    node.train(cfg, images, images, torch.zeros(0), tmp_path / "world")
+    trainer = Trainer(node, cfg, images, images, torch.zeros(0), Journal.create(tmp_path / "world", {"test": 1}),
+                      tmp_path / "world")
+    trainer._catch_up = lambda everything=False: trainer.pending.clear()
+    trainer.run()
     return seen
 
 

@@ -2,7 +2,8 @@
 
 The probes use bare Zenoh sessions holding the certificates of `maic keys` against the hub the
 swarm would open, so each rule is checked on its own in milliseconds; then one secure evaluation
-swarm (predictions identical to the vectorized evaluator) and one short secure training run.
+swarm (predictions identical to the vectorized evaluator) and one short secure training run (which
+also checks the learner's learning-rate schedule).
 Denials are silent (put() succeeds, nothing arrives), so every "nothing arrives" is measured after
 an allowed message sent later on the same path has arrived.
 """
@@ -25,8 +26,8 @@ import zenoh  # noqa: E402
 from bus.acl import access_control  # noqa: E402
 from bus.session import BusConfig, BusError, close_session, free_port, open_hub, open_session  # noqa: E402
 from deploy.keys import make_keys  # noqa: E402
-from test_swarm import read_predictions, swarm, test_set, vectorized  # noqa: E402,F401  (the Swarm fixtures)
-from watch_probe import poll_state  # noqa: E402
+from support.swarm import LR_SCHEDULE_FLAGS, check_lr_schedule, read_predictions, vectorized  # noqa: E402
+from support.watch_probe import poll_state  # noqa: E402
 
 RUN = "sec"
 RING4 = [[3], [0], [1], [2]]  # directed ring 0 -> 1 -> 2 -> 3 -> 0: agent i hears i-1 only
@@ -250,6 +251,7 @@ def test_maic_keys_without_cryptography_says_what_to_install(tmp_path, capsys, m
 # ------------------------------------------------------------------------------- whole swarms
 
 
+@pytest.mark.slow
 def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_path, test_set):
     from learner.models import resolve_model
 
@@ -273,10 +275,14 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
     assert labels == test_set.labels[:count].tolist() and predicted == ev.predicted.tolist()
 
 
+@pytest.mark.slow
 def test_secure_swarm_trains(swarm, tmp_path):
+    """A secure training swarm, watched; the same swarm checks the learner's learning-rate schedule (independent of
+    the transport: support.swarm.check_lr_schedule, which tests/test_swarm.py checks on a plain swarm where
+    cryptography is missing)."""
     out, port = tmp_path / "run", free_port()
-    s = swarm("--secure", "--train", "--agents", "2", "--graph", "complete", "--train-subset", "512", "--test-subset", "64",
-              "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--out", str(out),
+    s = swarm("--secure", "--train", "--agents", "2", "--graph", "complete", "--train-subset", "256", "--test-subset", "64",
+              "--rollouts", "2", *LR_SCHEDULE_FLAGS, "--reward", "ce", "--out", str(out),
               "--watch", "--watch-port", str(port), "--trace-every", "1")
     seen: dict[str, int] = {}
     stop = threading.Event()
@@ -291,11 +297,12 @@ def test_secure_swarm_trains(swarm, tmp_path):
     assert seen.get("status", 0) >= 2 and seen.get("outcome", 0) >= 1, seen
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
                     r"over (\d+) on-policy updates")[1]
-    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 2 * 512 // 64
+    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 3 * 256 // 64  # 3 epochs
     rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
     assert [r["stage"] for r in rows][-1] == 2
     keys = s.wait_line(r"mutual TLS with the keys of (\S+),")[1].group(1)
     assert not Path(keys).exists()  # the temporary keys of --secure are gone with the swarm
+    check_lr_schedule(out)
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -316,9 +323,7 @@ def test_bad_secure_options_are_one_line_errors(flags, message, keys_dir, tmp_pa
     assert len(err) == 1 and message in err[0], err
 
 
-def test_maic_hub_serves_the_graph_alone_and_prints_its_acl(keys_dir, tmp_path, capsys):
-    import subprocess
-
+def test_maic_hub_prints_its_acl(capsys):
     from deploy.cli import main
 
     assert main(["hub", "--print-acl", "--agents", "3", "--graph", "directed-ring", "--run", "x"]) == 0
@@ -327,6 +332,11 @@ def test_maic_hub_serves_the_graph_alone_and_prints_its_acl(keys_dir, tmp_path, 
     heard = rules["agent-1-data"]["key_exprs"]
     assert "maic/x/agent/0/msg" in heard and not any(k.startswith("maic/x/agent/2/") for k in heard)
     assert acl["default_permission"] == "deny" and {"cert_common_names": ["agent-1"], "id": "agent-1-cert"} in acl["subjects"]
+
+
+@pytest.mark.slow
+def test_maic_hub_serves_the_graph_alone(keys_dir, tmp_path):
+    import subprocess
 
     endpoint = f"tls/127.0.0.1:{free_port()}"
     hub = subprocess.Popen([sys.executable, "-m", "deploy.cli", "hub", "--agents", "4", "--graph", "directed-ring", "--run", RUN,

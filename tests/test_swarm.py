@@ -7,172 +7,30 @@ the world and the learner, talking over Zenoh on loopback.
 """
 from __future__ import annotations
 
-import csv
+import importlib.util
 import json
 import os
 import random
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agents.data import load_dataset
 from agents.graph import GraphError, Graph, load_graph
-from learner.evaluate import evaluate
+from support.swarm import LR_SCHEDULE_FLAGS, Swarm, alive, check_lr_schedule, read_predictions, vectorized
 
 TEST_IMAGES = 1000
-
-
-# ------------------------------------------------------------------------------------ helpers
-
-
-class Swarm:
-    """`maic swarm ...` in the background; its stderr lines kept with their arrival times."""
-
-    def __init__(self, *args: str, cwd: Path, data: Path):
-        env = {**os.environ, "MAIC_DATA_DIR": str(data), "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "swarm", *args], cwd=str(cwd), env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.lines: list[tuple[float, str]] = []
-        self.stdout = ""
-        self._cond = threading.Condition()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-        self._out_reader = threading.Thread(target=self._read_stdout, daemon=True)
-        self._out_reader.start()
-
-    def _read_stdout(self) -> None:
-        self.stdout = self.proc.stdout.read()
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            with self._cond:
-                self.lines.append((time.monotonic(), line.rstrip("\n")))
-                self._cond.notify_all()
-
-    def wait_line(self, pattern: str, timeout: float = 60.0, after: float = 0.0) -> tuple[float, re.Match]:
-        rx = re.compile(pattern)
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while True:
-                for when, line in self.lines:
-                    m = rx.search(line)
-                    if m and when >= after:
-                        return when, m
-                left = deadline - time.monotonic()
-                if left <= 0 or self.proc.poll() is not None and not self._reader.is_alive():
-                    raise AssertionError(f"no line matching {pattern!r}; output:\n{self.text()}")
-                self._cond.wait(min(left, 0.2))
-
-    def pid(self, name: str) -> int:
-        return int(self.wait_line(rf"started {name} \(pid (\d+)\)")[1].group(1))
-
-    def pids(self) -> list[int]:
-        return [int(m.group(1)) for _, line in list(self.lines) if (m := re.search(r"\(pid (\d+)\)", line))]
-
-    def finish(self, timeout: float = 120.0) -> int:
-        try:
-            self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            raise AssertionError(f"swarm still running after {timeout} s; output:\n{self.text()}")
-        self._reader.join(5)
-        self._out_reader.join(5)
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-    def text(self) -> str:
-        return "\n".join(line for _, line in list(self.lines))
-
-
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie is dead too
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-@pytest.fixture
-def swarm(tmp_path, mnist_dir):
-    """Start swarms with swarm(*args); every one is stopped at the end and must leave no process behind."""
-    started: list[Swarm] = []
-
-    def start(*args: str) -> Swarm:
-        s = Swarm(*args, cwd=tmp_path, data=mnist_dir)
-        started.append(s)
-        return s
-
-    yield start
-    for s in started:
-        s.kill()
-        deadline = time.monotonic() + 10
-        while any(alive(p) for p in s.pids()) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        left = [p for p in s.pids() if alive(p)]
-        for p in left:
-            os.kill(p, signal.SIGKILL)
-        assert not left, f"orphan processes {left}"
-
-
-def read_predictions(path: Path) -> tuple[list[int], list[int]]:
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
-    return [int(r["label"]) for r in rows], [int(r["predicted"]) for r in rows]
-
-
-@pytest.fixture(scope="module")
-def test_set(mnist_dir):
-    return load_dataset("mnist", False, mnist_dir, download=False)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, mnist_dir):
-    """A small checkpoint of the core trainer (3 agents): some perception and a policy that moves."""
-    from learner.config import TrainConfig
-    from learner.train import train
-
-    out = tmp_path_factory.mktemp("ckpt")
-    cfg = TrainConfig(agents=3, graph="complete", train_subset=512, test_subset=100, epochs_walk=1, epochs_policy=1,
-                      rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=str(mnist_dir), download=False, threads=1,
-                      out=str(out), progress=False)
-    return train(cfg)
-
-
-def vectorized(checkpoint: Path, test_set, graph: str, agents: int, count: int):
-    from learner.checkpoint import load_model
-    from learner.config import TrainConfig
-
-    net, data = load_model(checkpoint)
-    cfg = TrainConfig.from_dict(data["config"])
-    mix = load_graph(graph, agents).mix_matrix()
-    images, labels = test_set.images[:count], test_set.labels[:count]
-    ev = evaluate(net, images, labels, mix, cfg.world_config(), agents, "greedy", seed=0, communicate=cfg.communicate)
-    return ev, net, cfg, mix
 
 
 # -------------------------------------------------------------------------------- equivalence
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("graph", ["directed-ring", "complete"])
 def test_swarm_eval_predicts_like_the_vectorized_evaluator(graph, checkpoint, test_set, swarm, tmp_path):
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
@@ -272,6 +130,7 @@ def _per_agent(net, images, p0, mix, wcfg, actions):
 # -------------------------------------------------------------------------------- training
 
 
+@pytest.mark.slow
 def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_set):
     """Two short stages at f=8: the vectorized trainer's final test accuracy at this budget is 34-43% over seeds
     0-7 from about 10% (at f=4 it was 14-23%, and one CI machine's floats gave 11.6%: too close to chance)."""
@@ -296,25 +155,18 @@ def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_s
     assert abs(ev.accuracy - after) < 1e-9
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("cryptography") is not None,
+                    reason="checked on tests/test_secure.py::test_secure_swarm_trains's swarm (one swarm fewer)")
 def test_the_swarms_learner_follows_the_trainers_learning_rate_schedule(swarm, tmp_path):
-    """--lr-schedule cosine: the learner sets each epoch's rate as the vectorized trainer does (the
-    checkpoint after each epoch holds the rate Adam used in it), and --policy-trains all reaches it."""
-    from learner.config import TrainConfig
-    from learner.schedule import learning_rate
-
+    """--lr-schedule cosine: the learner sets each epoch's rate as the vectorized trainer does, and --policy-trains
+    all reaches it (support.swarm.check_lr_schedule). Where cryptography is installed the secure training swarm
+    of tests/test_secure.py checks this too, and this swarm is not started."""
     out = tmp_path / "run"
     s = swarm("--train", "--agents", "2", "--graph", "complete", "--train-subset", "256", "--test-subset", "100",
-              "--epochs-walk", "2", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.004", "--lr-policy", "0.002",
-              "--lr-schedule", "cosine", "--policy-trains", "all", "--reward", "ce", "--out", str(out))
+              "--rollouts", "2", *LR_SCHEDULE_FLAGS, "--reward", "ce", "--out", str(out))
     assert s.finish(timeout=150) == 0, s.text()
-    cfg = TrainConfig(epochs_walk=2, epochs_policy=1, lr=0.004, lr_policy=0.002, lr_schedule="cosine")
-    rates = [torch.load(out / f"epoch{e:03d}.pt", map_location="cpu", weights_only=True)["optimizer"]["param_groups"][0]["lr"]
-             for e in (1, 2)]
-    assert rates == [learning_rate(cfg, 0), learning_rate(cfg, 1)] == [0.004, 0.002]
-    last = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
-    assert last["stage"] == 2 and last["optimizer"]["param_groups"][0]["lr"] == learning_rate(cfg, 2) == 0.002
-    # stage 2 trained every module: the optimizer holds all of the network's parameters
-    assert len(last["optimizer"]["param_groups"][0]["params"]) == len(last["model"])
+    check_lr_schedule(out)
 
 
 # -------------------------------------------------------------------------------- consensus
@@ -334,7 +186,7 @@ def strong_digraphs(draw) -> Graph:
 @given(st.data())
 def test_consensus_over_the_bus_reaches_the_exact_average(data):
     """Agent nodes on random strongly connected digraphs, each in its own thread, over one Zenoh hub."""
-    from consensus_reference import agree_over_bus, ratio_consensus
+    from agents.consensus_all import agree_over_bus, ratio_consensus
     from agents.swarm_config import SwarmConfig
     from bus.session import free_port
 
@@ -373,6 +225,23 @@ def test_range_training_is_refused_by_the_swarm(capsys):
     assert "maic: error: --horizon-min/--agents-min" in err and "maic train" in err and "started" not in err
 
 
+def test_the_swarm_plan_round_trips_and_other_files_are_refused(tmp_path):
+    """deploy/plan.py: what the supervisor writes, every child reads back field for field; anything else is a ValueError."""
+    from agents.swarm_config import SwarmConfig
+    from deploy.plan import SwarmPlan
+    from learner.config import TrainConfig
+
+    plan = SwarmPlan("eval", TrainConfig(agents=3, window=8), SwarmConfig(run="p", tol=1e-5), checkpoint="c.pt",
+                     predictions="p.csv", summary="s.json")
+    assert SwarmPlan.read(plan.write(tmp_path / "run" / "swarm_plan.json")) == plan
+    for name, text, why in (("text", "not json", "not a readable swarm plan"),
+                            ("other", '{"format": "x", "version": 1}', "not a maic-swarm-plan v1 file"),
+                            ("mode", plan.to_json().replace('"eval"', '"sing"', 1), "mode 'sing'")):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=why):
+            SwarmPlan.read(tmp_path / name)
+
+
 # ------------------------------------------------------------------------------------ faults
 
 
@@ -385,6 +254,7 @@ def _sigkill_mid_episode(s: Swarm, name: str) -> float:
     return time.monotonic()
 
 
+@pytest.mark.slow
 def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint, test_set, swarm, tmp_path):
     pred_csv = tmp_path / "pred.csv"
     count = 2000
@@ -404,6 +274,7 @@ def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint,
     assert predicted == ev.predicted.tolist()  # the failed batch ran again: nothing lost, nothing changed
 
 
+@pytest.mark.slow
 def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
     s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000")
     s.wait_line(r"\[agent 1\] agent 1: weights version")
@@ -413,6 +284,7 @@ def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
     assert not [p for p in s.pids() if alive(p)]
 
 
+@pytest.mark.slow
 def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
     s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000")
     s.wait_line(r"\[agent 1\] agent 1: weights version")
@@ -422,6 +294,7 @@ def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
     assert not [p for p in s.pids() if alive(p)]
 
 
+@pytest.mark.slow
 def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm, tmp_path):
     import msgpack
     import zenoh
@@ -482,6 +355,7 @@ def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm
     assert "Traceback" not in text
 
 
+@pytest.mark.slow
 def test_learner_restart_resumes_at_its_checkpoint_and_the_world_runs_the_lost_batches_again(swarm, tmp_path):
     """Versions count the updates applied: a SIGKILLed learner comes back at its checkpoint's version, the
     world runs again the batches after it, and the run ends with every update applied once (32 of 32)."""

@@ -1,12 +1,12 @@
-"""All-nodes drivers of exact consensus (agents/exact_consensus.py), for its tests and benchmarks only.
+"""All-nodes drivers of exact consensus (agents/exact_consensus.py), for tests and benchmarks
+(agents/consensus_all.py does the same for ratio consensus).
 
 No agent holds the whole graph; these do. `make_exact_nodes` builds one ExactConsensusNode per node;
 `run_exact` drives them all in ticks exactly as the class docstring's driver loop does (publish;
 stop if finished; wait; advance), delivering through an optional seeded `Faults` injector that drops,
 duplicates, replays (an older payload of the same sender, again) and delays payloads, and shuffles
 each tick's deliveries. Plain nodes advance when missing() is empty (a reliable link: never drop);
-cumulative nodes advance every tick (the round wait W is one tick). Benchmarks import this file by
-putting tests/ on sys.path.
+cumulative nodes advance every tick (the round wait W is one tick).
 """
 from __future__ import annotations
 
