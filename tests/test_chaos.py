@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -66,7 +67,10 @@ def test_seeded_kills_of_every_role_end_with_the_undisturbed_bits(undisturbed, t
     _same(rep, out, undisturbed)
     landed = {k["victim"] for k in rep.kills if k["pid"] is not None}
     assert {"world", "learner", "agent 0", "agent 1"} <= landed, rep.kills
-    assert rep.world_starts >= 2 and rep.reruns >= 1  # the world came back; batches ran again, with the same results
+    # the world came back; the batches whose updates a learner restart lost ran again (each once more at least), with the
+    # same results (rep.mismatches == 0 above); how many were lost depends on when the learner died after its checkpoint
+    lost = sum(int(k) for k in re.findall(r"running again the (\d+) batch", rep.text))
+    assert rep.world_starts >= 2 and rep.reruns >= lost
     assert "the learner restarted at weights version" in rep.text and "Traceback" not in rep.text
 
 
