@@ -105,6 +105,7 @@ class Agreement:
         self.round_at: tuple[int, int] | None = None  # (batch, round) of the round being run
         self.agreed = -1  # the last batch whose consensus ended here
         self.lost = 0  # in-neighbours' payloads given up on after the round wait
+        self.late = 0  # exact consensus: records of the batch just averaged, from in-neighbours still relaying
         self._lock = threading.Lock()
 
     def listens_to(self) -> list[int]:
@@ -163,9 +164,10 @@ class Agreement:
             raise wire.WireError(f"{what}: {q.shape[0]} records for {msg['agents'].shape[0]} ids, or non-finite scores")
         if q.shape[0]:
             self.port.check(b, q[0], "classes", what)
-        if b == self.agreed and msg["done"]:
-            return  # a neighbour's final payload, after this node already held everything: nothing to do
-        if b <= self.agreed:
+        if b == self.agreed:  # an in-neighbour still relaying the batch this node has averaged (it ends at its own
+            self.late += 1    # in-eccentricity): expected, not bad input; counted, not logged
+            return
+        if b < self.agreed:
             raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
         if j not in self.ins:
             return  # an out-neighbour's (heard on lossy links for ratio consensus's lingering): not for exact

@@ -21,9 +21,9 @@ from support.swarm import alive, read_predictions, vectorized
 ROOT = Path(__file__).resolve().parent.parent
 
 # A forked agent's own pages (Private_Dirty: what it wrote after the fork: its Zenoh session, its tensors) and its
-# PSS (those plus its share of the fork server's torch and maic, shared copy-on-write). Measured here at 32 agents:
-# about 40 MB private and 65 MB PSS each (benchmarks/swarm_scale.py); an exec'd agent is 300-370 MB of each.
-PRIVATE_MB, PSS_MB = 90, 140
+# PSS (those plus its share of the fork server's torch and maic, shared copy-on-write), once all 32 are up. Measured
+# here (2026-12-22, 32 agents, mnist-f4t7): 26-28 MB private and 38-39 MB PSS each; an exec'd agent is 300-370 MB.
+PRIVATE_MB, PSS_MB = 60, 100
 
 
 def smaps_mb(pid: int) -> dict[str, float]:
@@ -41,7 +41,9 @@ def smaps_mb(pid: int) -> dict[str, float]:
 
 
 class PeakMemory(threading.Thread):
-    """The largest figures each agent process reached, read every 0.2 s until stopped."""
+    """The largest figures each agent process reached once all were up, read every 0.2 s until stopped (PSS splits
+    the fork server's shared pages among the processes that map them: while few agents exist each one's share is
+    large, so it is read only when the whole swarm shares them)."""
 
     def __init__(self, swarm, agents: int):
         super().__init__(daemon=True)
@@ -51,7 +53,11 @@ class PeakMemory(threading.Thread):
 
     def run(self) -> None:
         while not self.halt.is_set():
-            for line in [line for _, line in list(self.swarm.lines)]:
+            lines = [line for _, line in list(self.swarm.lines)]
+            if sum(bool(re.search(r"agent \d+ of \d+ up", line)) for line in lines) < self.agents:
+                self.halt.wait(0.2)
+                continue
+            for line in lines:
                 m = re.search(r"started agent (\d+) \(pid (\d+)\)", line)
                 if m and alive(int(m.group(2))):
                     seen = self.peak.setdefault(int(m.group(1)), {})
