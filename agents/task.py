@@ -45,7 +45,7 @@ from gymnasium import spaces
 from agents import world
 from agents.graph import check_graph, load_graph
 from agents.task_spec import TaskSpec
-from agents.world_env import ImageClassificationEnv
+from agents.world_env import ImageClassificationEnv, check_actions
 
 REWARDS = ("correct", "neg-ce", "l2")
 VOTES = ("discrete", "scores")
@@ -218,12 +218,7 @@ class ImageClassificationTask(ImageClassificationEnv):
         return self._split(obs), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
-        if not self.agents:
-            raise RuntimeError("step() called on a finished (or never reset) episode; call reset() first")
-        missing = [a for a in self.agents if a not in actions]
-        unknown = [a for a in actions if a not in self.agents]
-        if missing or unknown:
-            raise ValueError(f"step() needs one action per live agent; missing {missing}, unknown {unknown}")
+        check_actions(self.agents, actions)
         last = self.timestep == self.horizon - 1
         moves, messages, votes = zip(*(self._parse(a, actions[a], last) for a in self.agents))
         message = torch.from_numpy(np.stack(messages))[None] if self.message_size else None

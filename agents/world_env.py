@@ -33,6 +33,15 @@ _COLOURS = np.array(
 )
 
 
+def check_actions(live: list[str], actions: dict[str, Any]) -> None:
+    """The parallel API's contract for step(): exactly one action per live agent (both envs of maic)."""
+    if not live:
+        raise RuntimeError("step() called on a finished (or never reset) episode; call reset() first")
+    missing = [a for a in live if a not in actions]
+    unknown = [a for a in actions if a not in live]
+    if missing or unknown:
+        raise ValueError(f"step() needs one action per live agent; missing {missing}, unknown {unknown}")
+
 class ImageClassificationEnv(ParallelEnv):
     """Agents moving windows over one image; see the module docstring."""
 
@@ -131,12 +140,7 @@ class ImageClassificationEnv(ParallelEnv):
         return self._observations(), infos
 
     def step(self, actions: dict[str, Any]):
-        if not self.agents:
-            raise RuntimeError("step() called on a finished (or never reset) episode; call reset() first")
-        missing = [a for a in self.agents if a not in actions]
-        unknown = [a for a in actions if a not in self.agents]
-        if missing or unknown:
-            raise ValueError(f"step() needs one action per live agent; missing {missing}, unknown {unknown}")
+        check_actions(self.agents, actions)
         acts = []
         for a in self.agents:
             act = int(np.asarray(actions[a]).reshape(()))
