@@ -72,7 +72,7 @@ def make_images():
 
 # ------------------------------------------------------------------------------------ tiers
 
-# a test using one starts processes or trains: it must be marked slow (undisturbed: tests/test_chaos.py's reference training)
+# a test using one starts processes or trains: it must be marked slow
 PROCESS_FIXTURES = {"swarm", "checkpoint", "undisturbed"}
 
 
@@ -107,6 +107,33 @@ def swarm(tmp_path, mnist_dir):
 def test_set(mnist_dir) -> ImageSet:
     """The whole MNIST test set (10,000 images)."""
     return load_dataset("mnist", False, mnist_dir, download=False)
+
+
+@pytest.fixture(scope="session")
+def data_env(mnist_dir):
+    """MAIC_DATA_DIR set to the suite's MNIST for every process a test starts, until the session ends."""
+    old = os.environ.get("MAIC_DATA_DIR")
+    os.environ["MAIC_DATA_DIR"] = str(mnist_dir)
+    yield mnist_dir
+    if old is None:
+        os.environ.pop("MAIC_DATA_DIR", None)
+    else:
+        os.environ["MAIC_DATA_DIR"] = old
+
+
+@pytest.fixture(scope="session")
+def undisturbed(data_env, tmp_path_factory):
+    """tests/support/chaos_run.py's training, undisturbed, once per session: (its folder, deploy/chaos.digest of it).
+    The chaos tests of tests/test_chaos.py and tests/test_netns.py must end with these bits."""
+    from deploy import chaos
+    from support.chaos_run import ARGS, UPDATES
+
+    out = tmp_path_factory.mktemp("undisturbed") / "run"
+    rep = chaos.run(ARGS, out, timeout=300)
+    assert rep.rc == 0 and not rep.leftovers, rep.text[-3000:]
+    d = chaos.digest(out)
+    assert d["checkpoint"]["weights_version"] == UPDATES and len(d["rows"]) == 3 and len(d["updates"]) == UPDATES
+    return out, d
 
 
 @pytest.fixture(scope="session")

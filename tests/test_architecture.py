@@ -159,3 +159,13 @@ def test_the_circle_finder_sees_a_circle(tmp_path):
         ROOT = root
     assert graph["pkg.a"] == {"pkg.b"} and graph["pkg.b"] == {"pkg.a"}
     assert circles(graph) == [["pkg.a", "pkg.b"]]
+
+
+def test_tests_share_helpers_only_through_support():
+    """A test module imports no other test module (shared helpers live in tests/support/), and no benchmark
+    imports the tests at all (what benchmarks share with tests is product code)."""
+    test_names = {p.stem for p in (ROOT / "tests").glob("test_*.py")} | {"conftest"}
+    wrong = {str(p.relative_to(ROOT)): sorted(imported_packages(p) & test_names) for p in (ROOT / "tests").glob("*.py")}
+    wrong |= {str(p.relative_to(ROOT)): sorted(imported_packages(p) & (test_names | {"support", "tests"}))
+              for p in (ROOT / "benchmarks").glob("*.py")}
+    assert {k: v for k, v in wrong.items() if v} == {}

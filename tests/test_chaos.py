@@ -23,33 +23,7 @@ import torch
 
 from deploy import chaos
 
-# 2 agents at f=8, 2 epochs of 24 batches (48 updates), a checkpoint every 5: ~10 s of training here
-ARGS = ["--agents", "2", "--graph", "complete", "--window", "8", "--train-subset", "1536", "--test-subset", "64",
-        "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.003", "--lr-policy", "0.003",
-        "--reward", "ce", "--threads", "1", "--checkpoint-every", "5"]
-UPDATES = 2 * 1536 // 64
-
-
-@pytest.fixture(scope="module")
-def env(mnist_dir):
-    old = os.environ.get("MAIC_DATA_DIR")
-    os.environ["MAIC_DATA_DIR"] = str(mnist_dir)
-    yield
-    if old is None:
-        os.environ.pop("MAIC_DATA_DIR", None)
-    else:
-        os.environ["MAIC_DATA_DIR"] = old
-
-
-@pytest.fixture(scope="module")
-def undisturbed(env, tmp_path_factory):
-    """The same training undisturbed: its folder and digest."""
-    out = tmp_path_factory.mktemp("undisturbed") / "run"
-    rep = chaos.run(ARGS, out, timeout=300)
-    assert rep.rc == 0 and not rep.leftovers, rep.text[-3000:]
-    d = chaos.digest(out)
-    assert d["checkpoint"]["weights_version"] == UPDATES and len(d["rows"]) == 3 and len(d["updates"]) == UPDATES
-    return out, d
+from support.chaos_run import ARGS
 
 
 def _same(rep: chaos.Report, out: Path, undisturbed) -> None:

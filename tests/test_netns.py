@@ -78,12 +78,12 @@ def test_the_namespaces_are_deleted_when_the_run_fails(prefix, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_training_across_namespaced_hosts_survives_a_kill_of_each_role_restarted_by_hand(prefix, tmp_path, capfd):
+def test_a_training_across_namespaced_hosts_survives_a_kill_of_each_role_restarted_by_hand(prefix, undisturbed, tmp_path, capfd):
     """`maic world`, `maic learner` and `maic agent` on their own hosts, each SIGKILLed once mid-training and
     restarted by hand with an operator's command (`--resume` for the world and the learner): the run ends
     with the bits of the same training run undisturbed by `maic swarm` on one host."""
     from deploy import chaos, netns_chaos
-    from test_chaos import ARGS
+    from support.chaos_run import ARGS
 
     train = [a for i, a in enumerate(ARGS) if a not in ("--agents", "--graph") and ARGS[i - 1] not in ("--agents", "--graph")]
     out = tmp_path / "hosts"
@@ -93,7 +93,4 @@ def test_a_training_across_namespaced_hosts_survives_a_kill_of_each_role_restart
     err = capfd.readouterr().err
     assert "killed and restarted: world, learner, agent 1" in err
     assert not netns.leftovers(prefix)
-    reference = tmp_path / "one-host"
-    rep = chaos.run(ARGS, reference, timeout=300)
-    assert rep.rc == 0, rep.text[-3000:]
-    assert chaos.differences(chaos.digest(reference), chaos.digest(out)) == []
+    assert chaos.differences(undisturbed[1], chaos.digest(out)) == []  # the same run on one host, undisturbed

@@ -41,9 +41,9 @@ def smaps_mb(pid: int) -> dict[str, float]:
 
 
 class PeakMemory(threading.Thread):
-    """The largest figures each agent process reached once all were up, read every 0.2 s until stopped (PSS splits
-    the fork server's shared pages among the processes that map them: while few agents exist each one's share is
-    large, so it is read only when the whole swarm shares them)."""
+    """The largest figures each agent process reached while all were up, read every 0.2 s (PSS splits the fork
+    server's shared pages among the processes that map them: while few agents exist, at the start and at the end,
+    each one's share is large, so it is read only while the whole swarm shares them)."""
 
     def __init__(self, swarm, agents: int):
         super().__init__(daemon=True)
@@ -57,12 +57,14 @@ class PeakMemory(threading.Thread):
             if sum(bool(re.search(r"agent \d+ of \d+ up", line)) for line in lines) < self.agents:
                 self.halt.wait(0.2)
                 continue
-            for line in lines:
-                m = re.search(r"started agent (\d+) \(pid (\d+)\)", line)
-                if m and alive(int(m.group(2))):
-                    seen = self.peak.setdefault(int(m.group(1)), {})
-                    for k, v in smaps_mb(int(m.group(2))).items():
-                        seen[k] = max(seen.get(k, 0.0), v)
+            pids = {int(m.group(1)): int(m.group(2)) for line in lines
+                    if (m := re.search(r"started agent (\d+) \(pid (\d+)\)", line))}
+            if len(pids) < self.agents or not all(alive(p) for p in pids.values()):
+                return  # the swarm is shutting down: the last ones alive share the server's pages among fewer
+            for i, pid in pids.items():
+                seen = self.peak.setdefault(i, {})
+                for k, v in smaps_mb(pid).items():
+                    seen[k] = max(seen.get(k, 0.0), v)
             self.halt.wait(0.2)
 
 
