@@ -6,7 +6,9 @@ kernel's OOM killer ends halfway (64 exec'd agents did exactly that at 18.4 GB o
                 PER_AGENT_MB per agent (forked: its private pages and its share of the server's; exec'd:
                 a whole interpreter with torch), against MemAvailable of /proc/meminfo;
   descriptors   a peer of the mesh holds a socket per other process (client mode: one), so the soft
-                RLIMIT_NOFILE must cover them; it is raised to the hard limit when that is enough.
+                RLIMIT_NOFILE must cover them; it is raised to the hard limit when that is enough;
+  the mesh      above PEER_MAX agents a mesh of peers is refused: at 128 (8,128 links) it held 29,597
+                sockets, took 135 s to start and lost liveliness tokens, so its first batch failed 6 times.
 The per-agent figures are measured by benchmarks/swarm_scale.py (docs/SWARM.md, "At scale") and
 rounded up; a start that still runs out is named by `oom_hint` in the supervisor's error.
 """
@@ -18,6 +20,7 @@ from pathlib import Path
 BASE_MB = 1200  # supervisor (hub), fork server, world (the dataset), learner
 PER_AGENT_MB = {"fork": 70, "exec": 420}
 FDS_PER_LINK, FDS_SPARE = 2, 256
+PEER_MAX = 64  # the largest mesh of peers measured to work here (docs/SWARM.md, "Peer mesh or clients of the hub")
 
 
 class CapacityError(ValueError):
@@ -41,6 +44,10 @@ def needed_mb(agents: int, start: str) -> float:
 
 def check(agents: int, start: str, mode: str) -> None:
     """CapacityError when `agents` processes started by `start` in Zenoh `mode` cannot fit here."""
+    if mode == "peer" and agents > PEER_MAX:
+        raise CapacityError(f"{agents} agents as a mesh of peers ({agents * (agents - 1) // 2} links): above {PEER_MAX} the "
+                            "mesh fails here (at 128: 29,597 sockets, 135 s to start, liveliness lost); use --zenoh-mode "
+                            "client or auto (a star of clients through the hub)")
     have = available_mb()
     need = needed_mb(agents, start)
     if have is not None and need > have:

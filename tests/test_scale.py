@@ -122,6 +122,14 @@ def test_the_capacity_figures_scale_with_the_start():
     capacity.check(2, "fork", "peer")  # two agents fit any machine that runs the suite
 
 
+def test_a_mesh_of_peers_too_large_is_refused_in_one_line(capsys):
+    from deploy.cli import main
+
+    assert main(["swarm", "--eval", "mnist-f4t7", "--agents", "128", "--graph", "directed-ring", "--zenoh-mode", "peer"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "128 agents as a mesh of peers (8128 links)" in err[0] and "--zenoh-mode client" in err[0], err
+
+
 @pytest.mark.parametrize("graph_name", ["directed-ring", "random:p=0.3,seed=2"])
 def test_exact_consensus_over_the_bus_with_faults_has_the_evaluators_bits(graph_name):
     """Every agent's own exact driver in a thread over one hub, links dropping, duplicating and delaying payloads:
