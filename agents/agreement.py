@@ -105,7 +105,6 @@ class Agreement:
         self.round_at: tuple[int, int] | None = None  # (batch, round) of the round being run
         self.agreed = -1  # the last batch whose consensus ended here
         self.lost = 0  # in-neighbours' payloads given up on after the round wait
-        self.late = 0  # exact consensus: records of the batch just averaged, from in-neighbours still relaying
         self._lock = threading.Lock()
 
     def listens_to(self) -> list[int]:
@@ -165,8 +164,7 @@ class Agreement:
         if q.shape[0]:
             self.port.check(b, q[0], "classes", what)
         if b == self.agreed:  # an in-neighbour still relaying the batch this node has averaged (it ends at its own
-            self.late += 1    # in-eccentricity): expected, not bad input; counted, not logged
-            return
+            return            # in-eccentricity): expected, not bad input, so neither dropped nor logged
         if b < self.agreed:
             raise wire.WireError(f"{what}: batch {b}, whose consensus has ended here")
         if j not in self.ins:

@@ -42,6 +42,7 @@ def check_actions(live: list[str], actions: dict[str, Any]) -> None:
     if missing or unknown:
         raise ValueError(f"step() needs one action per live agent; missing {missing}, unknown {unknown}")
 
+
 class ImageClassificationEnv(ParallelEnv):
     """Agents moving windows over one image; see the module docstring."""
 

@@ -72,13 +72,9 @@ def tree(root: int) -> set[int]:
 
 
 def pss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-            if line.startswith("Pss:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
+    from deploy.capacity import smaps_mb
+
+    return smaps_mb(pid).get("Pss", 0.0)
 
 
 def sockets(pid: int) -> int:

@@ -38,6 +38,21 @@ def available_mb() -> float | None:
     return None
 
 
+def smaps_mb(pid: int) -> dict[str, float]:
+    """Every figure of /proc/PID/smaps_rollup (Pss, Rss, Private_Dirty, Anonymous, ...) in MB; empty once the
+    process is gone. What the per-agent figures above were measured with (benchmarks/swarm_scale.py)."""
+    try:
+        text = Path(f"/proc/{pid}/smaps_rollup").read_text()
+    except OSError:
+        return {}
+    out = {}
+    for line in text.splitlines():
+        name, _, rest = line.partition(":")
+        if rest.endswith(" kB"):
+            out[name] = int(rest.split()[0]) / 1024
+    return out
+
+
 def needed_mb(agents: int, start: str) -> float:
     return BASE_MB + agents * PER_AGENT_MB[start]
 

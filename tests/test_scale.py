@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from deploy.capacity import smaps_mb
 from support.swarm import alive, read_predictions, vectorized
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -24,20 +25,6 @@ ROOT = Path(__file__).resolve().parent.parent
 # PSS (those plus its share of the fork server's torch and maic, shared copy-on-write), once all 32 are up. Measured
 # here (2026-12-22, 32 agents, mnist-f4t7): 26-28 MB private and 38-39 MB PSS each (median); an exec'd agent is 300-370 MB.
 PRIVATE_MB, PSS_MB = 60, 100
-
-
-def smaps_mb(pid: int) -> dict[str, float]:
-    """Pss, Rss, Private_Dirty, Private_Clean, Shared_Clean and Anonymous of a process, in MB (empty once it is gone)."""
-    try:
-        text = Path(f"/proc/{pid}/smaps_rollup").read_text()
-    except OSError:
-        return {}
-    out = {}
-    for line in text.splitlines():
-        m = re.match(r"(Pss|Rss|Private_Dirty|Private_Clean|Shared_Clean|Anonymous):\s+(\d+) kB", line)
-        if m:
-            out[m.group(1)] = int(m.group(2)) / 1024
-    return out
 
 
 class PeakMemory(threading.Thread):
