@@ -17,7 +17,7 @@ import torch
 from agents import step as agent_step
 from agents import world
 from agents.net import AgentNet
-from agents.seeds import agent_seed
+from agents.draws import agent_draws
 
 
 class Trajectory(NamedTuple):
@@ -58,10 +58,10 @@ def run_episodes(
     policy = ep["policy"]
     decide = policy != "uniform"
     communicate = ep["communicate"] and K > 0
-    gen = torch.Generator().manual_seed(agent_seed(ep["seed"], ep["slot"], agent))
+    # the walk's moves or the policy's sampling uniforms, as the vectorized trainer draws this agent's (agents/draws.py)
+    draws = agent_draws(policy, ep["seed"], ep["slot"], agent, T - 1, G, net.cfg.actions)
     image_index = torch.arange(B).repeat_interleave(R)
     pose = poses0[:, :, agent].reshape(G, 2)
-    uniform = agent_step.uniform_moves(T - 1, (G,), net.cfg.actions, gen) if not decide else None
 
     state = agent_step.initial_state(G, net.cfg.hidden)
     inbox = agent_step.zero_inbox(G, K, net.cfg.message)
@@ -84,11 +84,11 @@ def run_episodes(
         if communicate:
             send(t, out.message)
         if decide:
-            a, logp = agent_step.choose(out.logits, policy, gen)
+            a, logp = agent_step.choose(out.logits, policy, None, None, draws[t] if draws is not None else None)
             if record:
                 log_prob = log_prob + logp
         else:
-            a = uniform[t]
+            a = draws[t]
         taken.append(a)
         if trace is not None:
             trace(t, pose, a, state)

@@ -138,6 +138,17 @@ def choose(logits: torch.Tensor, how: str, generator: torch.Generator | None = N
     return a, logp_all.gather(1, a[:, None]).squeeze(1)
 
 
+def sample_move(logits: torch.Tensor, t: int, generator: torch.Generator | None, noise: torch.Tensor | None,
+                recorded: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """choose(logits, "sample") at step t of a batch (rows flattened): drawn by `noise[t]` (or the
+    generator), or, given the `recorded` moves (T−1, ...), step t's recorded one, with the very
+    operations of the draw: the swarm's learner replays a sampled batch as the trainer computed it."""
+    rows = logits.shape[0]
+    if recorded is not None:
+        return choose(logits, "replay", None, recorded[t].reshape(rows))
+    return choose(logits, "sample", generator, None, noise[t].reshape(rows) if noise is not None else None)
+
+
 def uniform_moves(steps: int, rows: tuple[int, ...], actions: int, generator: torch.Generator | None,
                   device: torch.device | str = "cpu") -> torch.Tensor:
     """A random walk's moves (steps, *rows), uniform over the actions: the one draw that the trainer

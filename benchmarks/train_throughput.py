@@ -31,9 +31,10 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from agents import world
+from agents.draws import batch_draws
 from deploy.flags import add_config_flags, config_from_args
 from learner.loss import generalized_pg_loss, reward
-from learner.rollout import rollout, uniform_actions
+from learner.rollout import rollout
 from learner.config import TrainConfig
 from learner.distributed import SINGLE, Group, from_environment, launch
 from learner.train import make_optimizer, prepare
@@ -109,7 +110,7 @@ def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random"):
     mine = group.share(B)
 
     images, labels = fake.images.to(cfg.device), fake.labels.to(cfg.device)
-    moves = torch.Generator(device=cfg.device).manual_seed(1)  # the actions, drawn on the model's device as in training
+    slot = iter(range(1 << 62))  # the schedule's slots: each update draws its batch's moves per agent as training does
 
     T = wcfg.horizon
 
@@ -117,8 +118,9 @@ def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random"):
         idx = torch.randint(0, len(fake), (B,), generator=gen)[mine].to(cfg.device)
         p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)[mine].to(cfg.device)
         # the batch's draws as learner/train.py makes them: the walk's moves, or the uniforms whose CDF inversion samples π
-        acts = uniform_actions(T, B, R, N, net.cfg.actions, moves, cfg.device)[:, mine] if policy == "uniform" else None
-        noise = torch.rand((T - 1, B, R, N), generator=moves, device=cfg.device)[:, mine] if policy == "sample" else None
+        draws = batch_draws(policy, cfg.seed, next(slot), N, T - 1, B, R, net.cfg.actions, cfg.device)[:, mine]
+        acts = draws if policy == "uniform" else None
+        noise = draws if policy == "sample" else None
         out = rollout(net, images[idx], p0, run.mix, wcfg, policy, actions=acts, noise=noise, compile=cfg.compile)
         loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels[idx], cfg.reward), cfg.baseline)
         opt.zero_grad(set_to_none=True)

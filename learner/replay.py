@@ -71,9 +71,12 @@ def replay(net: AgentNet, traj: Trajectories, mix: torch.Tensor, cfg: WorldConfi
     """The loss of the recorded episodes under `net`, with autograd.
 
     A random walk's moves do not depend on the weights (the trainer's stage 1 has log p = 0), so for
-    policy "uniform" the log p term is left out, exactly as in the vectorized trainer.
+    policy "uniform" the log p term is left out, exactly as in the vectorized trainer. The rollout runs
+    under the behaviour policy itself with the recorded moves in place of its draws (learner/rollout.py),
+    so that it takes the trainer's very path and a swarm trains to the trainer's bits.
     """
-    out = rollout(net, traj.images, traj.poses0, mix, cfg, "replay", actions=traj.actions, communicate=communicate)
+    policy = traj.policy if traj.policy in ("uniform", "sample") else "replay"
+    out = rollout(net, traj.images, traj.poses0, mix, cfg, policy, actions=traj.actions, communicate=communicate)
     r = reward(out.q_bar, traj.labels, reward_kind)
     log_prob = torch.zeros_like(out.log_prob) if traj.policy == "uniform" else out.log_prob
     return Replayed(generalized_pg_loss(log_prob, r, baseline), r, out)

@@ -227,7 +227,9 @@ def rollout(
     """Run B·R episodes of N agents: images (B, C, H, W), poses0 (B, R, N, 2), mix (N, N).
 
     `actions` are the recorded moves (replay) or, for "uniform", moves drawn beforehand (else drawn
-    here); `noise` (T−1, B, R, N) uniforms make "sample" invert π's CDF (agents/step.choose).
+    here), or for "sample" the moves a draw made, taken in its place with the draw's own operations (the
+    swarm's learner: the trainer's bits, agents/step.sample_move); `noise` (T−1, B, R, N) uniforms make
+    "sample" invert π's CDF (agents/step.choose).
     `compile` (--compile) runs the T steps of the known-pose policies (uniform, replay) through
     torch.compile: the same operations, fused (tests/test_compile.py checks it against eager). The paper's
     stage 2 (sampled moves, only the decision modules training) runs in learner/sampled.py's two passes, and
@@ -245,12 +247,16 @@ def rollout(
     image_index = torch.arange(B, device=device).repeat_interleave(R * N)
     pose = poses0.reshape(rows, 2)
 
+    recorded = actions if policy == "sample" else None
+    if recorded is not None and recorded.shape != (T - 1, B, R, N):
+        raise ValueError(f"recorded moves need shape {(T - 1, B, R, N)}, got {tuple(recorded.shape)}")
     trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
     if fast and sampled.applies(net, policy, trains, record_messages):
-        q, log_prob, taken_moves, seen_poses = sampled.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
+        q, log_prob, taken_moves, seen_poses = sampled.rollout(net, images, poses0, mix, cfg, generator, communicate, noise, recorded)
         return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
     if fast and sampled_all.applies(policy, trains, record_messages):
-        q, log_prob, taken_moves, seen_poses = sampled_all.rollout(net, images, poses0, mix, cfg, generator, communicate, noise)
+        q, log_prob, taken_moves, seen_poses = sampled_all.rollout(net, images, poses0, mix, cfg, generator, communicate, noise,
+                                                                   recorded)
         return Rollout(q=q, q_bar=q.mean(dim=2), log_prob=log_prob, actions=taken_moves, poses=seen_poses, messages=None)
     known = policy in ("uniform", "replay")
     decide = policy != "uniform"
@@ -276,7 +282,8 @@ def rollout(
             return perceive_rows(net, images, image_index, seen[-1], f, decide, trains)
 
         def act(t: int, logits: torch.Tensor):
-            a, logp = agent_step.choose(logits, policy, generator, None, noise[t].reshape(rows) if noise is not None else None)
+            a, logp = (agent_step.sample_move(logits, t, generator, noise, recorded) if policy == "sample" else
+                       agent_step.choose(logits, policy, generator, None, noise[t].reshape(rows) if noise is not None else None))
             seen.append(world.move(seen[-1], a, cfg.move, H, W, f))
             return a, logp
 

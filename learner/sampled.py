@@ -183,8 +183,9 @@ class Percepts:
 
 
 def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
-           generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
-    """Pass A: the sampled episodes without autograd. (q (B, R, N, M), actions (T−1, rows), poses
+           generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None,
+           recorded: torch.Tensor | None = None):
+    """Pass A: the sampled episodes without autograd (or the `recorded` moves, agents/step.sample_move). (q (B, R, N, M), actions (T−1, rows), poses
     (T, B, R, N, 2), what the decision chain's backward needs: a dict of (T−1, rows, ·) records and
     the Percepts)."""
     # long because: the step loop and what it records for pass B read best in one piece
@@ -245,8 +246,7 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
                 break
             if communicate:
                 inbox = net.message(h).view(G, N, -1)
-            a, _ = agent_step.choose(net.policy(hd), "sample", generator, None,
-                                     noise[t].reshape(rows) if noise is not None else None)
+            a = recorded[t].reshape(rows) if recorded is not None else agent_step.sample_move(net.policy(hd), t, generator, noise, None)[0]
             position = perceive.next[position, a]
             positions.append(position)
             taken.append(a)
@@ -256,11 +256,12 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
 
 
 def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
-            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
+            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None,
+            recorded: torch.Tensor | None = None):
     """learner.rollout.rollout(policy="sample") for the paper's stage 2: (q, log p (B, R), actions, poses)."""
     B, R, N, _ = poses0.shape
     T, rows, n = cfg.horizon, B * R * N, net.cfg.hidden
-    q, actions, poses, rec, perceive = pass_a(net, images, poses0, mix, cfg, generator, communicate, noise)
+    q, actions, poses, rec, perceive = pass_a(net, images, poses0, mix, cfg, generator, communicate, noise, recorded)
     log_prob = torch.zeros(rows, device=images.device)
     if len(actions):
         cell = net.decision

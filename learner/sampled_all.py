@@ -118,8 +118,10 @@ def applies(policy: str, trains: bool, record_messages: bool) -> bool:
 
 
 def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
-            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None):
-    """learner.rollout.rollout(policy="sample") where perception trains: (q, log p (B, R), actions, poses)."""
+            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None,
+            recorded: torch.Tensor | None = None):
+    """learner.rollout.rollout(policy="sample") where perception trains: (q, log p (B, R), actions, poses);
+    `recorded` moves (T−1, B, R, N) are taken instead of drawn (agents/step.sample_move)."""
     # long because: one step loop, the shared first step beside the others, as learner/rollout.py's _time_loop
     B, R, N, _ = poses0.shape
     T, f = cfg.horizon, cfg.window
@@ -158,7 +160,7 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
             break
         if communicate:
             inbox = net.message(h).view(G, N, -1)
-        a, logp = agent_step.choose(logits, "sample", generator, None, noise[t].reshape(rows) if noise is not None else None)
+        a, logp = agent_step.sample_move(logits, t, generator, noise, recorded)
         log_prob = log_prob + logp
         pose = world.move(pose, a, cfg.move, H, W, f)
         seen.append(pose)

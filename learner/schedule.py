@@ -28,6 +28,11 @@ def epoch_order(cfg: TrainConfig, epoch: int, count: int) -> torch.Tensor:
     return torch.randperm(count, generator=torch.Generator().manual_seed(order_seed(cfg.seed, epoch)))
 
 
+def batches_per_epoch(cfg: TrainConfig, count: int) -> int:
+    """P: slot s of a run is batch s % P of epoch s // P (the swarm's world and the trainer count alike)."""
+    return math.ceil(count / cfg.batch_size)
+
+
 def stage_of(cfg: TrainConfig, epoch: int) -> int:
     """Stage (1 random walks, 2 policy) of 0-based epoch `epoch`."""
     return 1 if epoch < cfg.epochs_walk else 2

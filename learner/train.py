@@ -1,9 +1,10 @@
 """The two-stage trainer: stage 1 random walks train perception, communication and prediction;
 stage 2 freezes all of that and trains the decision LSTM and the policy.
 
-Every epoch ends with a test evaluation, a metrics row and a checkpoint. Epoch e draws its
-randomness from a generator seeded by (seed, e), so `--resume` continues exactly as an
-uninterrupted run would.
+Every epoch ends with a test evaluation, a metrics row and a checkpoint. Epoch e draws its images
+and poses from a generator seeded by (seed, e) (learner/schedule.py), and each batch's moves per
+agent from seeds of (seed, slot, agent) (agents/draws.py), so `--resume` continues exactly as an
+uninterrupted run would, and a swarm's agents draw the very moves this trainer draws.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from agents.data import ImageSet, load_configured
+from agents.draws import batch_draws
 from agents.graph import BUILTINS, Graph, is_builtin
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
@@ -23,8 +25,8 @@ from learner.config import TrainConfig
 from learner.distributed import SINGLE, Group, from_environment
 from learner.evaluate import EVAL_POLICIES, evaluate
 from learner.loss import generalized_pg_loss, reward
-from learner.rollout import rollout, uniform_actions
-from learner.schedule import epoch_batches, epoch_generator, learning_rate, stage_of
+from learner.rollout import rollout
+from learner.schedule import batches_per_epoch, epoch_batches, learning_rate, stage_of
 from learner.tensorboard import Writer, open_writer
 
 
@@ -96,7 +98,6 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
     # long because: the update and its bookkeeping in one place, as the README describes them
     cfg, net, group = run.cfg, run.net, run.group
     stage = stage_of(cfg, epoch)
-    gen = epoch_generator(cfg, epoch, cfg.device)  # actions, on the model's device
     wcfg = cfg.world_config()
     images, labels = run.train_set.images, run.train_set.labels
     _, _, H, W = images.shape
@@ -108,22 +109,24 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
         tb.restart_clock()
     bar = tqdm(total=len(labels), desc=f"epoch {epoch + 1}/{cfg.epochs} stage {stage}", unit="img",
                disable=not (progress and group.main), leave=False)
-    for batch in epoch_batches(cfg, epoch, len(labels), H, W):
+    first_slot = epoch * batches_per_epoch(cfg, len(labels))  # the schedule's slots, as a swarm's world counts them
+    for k, batch in enumerate(epoch_batches(cfg, epoch, len(labels), H, W)):
         B, (_, R, N, _) = len(batch.image_ids), batch.poses0.shape
         T = batch.horizon
         mine = group.share(B)
         idx = batch.image_ids[mine]
         n = len(idx)
-        # the batch's draws, whole, in the order the rollout itself would make them
-        acts = uniform_actions(T, B, R, N, net.cfg.actions, gen, cfg.device)[:, mine] if batch.policy == "uniform" else None
-        noise = torch.rand((max(T - 1, 0), B, R, N), generator=gen, device=cfg.device)[:, mine] if batch.policy == "sample" else None
+        # the batch's draws, whole, per agent as the swarm's agents draw them (agents/draws.py), then this process's share
+        draws = batch_draws(batch.policy, cfg.seed, first_slot + k, N, T - 1, B, R, net.cfg.actions, cfg.device)
+        acts = draws[:, mine] if batch.policy == "uniform" else None
+        noise = draws[:, mine] if batch.policy == "sample" else None
         opt.zero_grad(set_to_none=True)
         if n:
             imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
             # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
             out = rollout(net, imgs, batch.poses0[mine].to(cfg.device), run.mix_for(N),
                           wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), batch.policy,
-                          actions=acts, generator=gen, communicate=cfg.communicate, noise=noise, compile=cfg.compile)
+                          actions=acts, communicate=cfg.communicate, noise=noise, compile=cfg.compile)
             r = reward(out.q_bar, labs, cfg.reward)
             loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
             if group.size > 1:

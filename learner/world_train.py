@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import time
 from collections import deque
@@ -37,7 +36,7 @@ from agents.data import ImageSet
 from bus import keys
 from learner.config import TrainConfig
 from learner.journal import BATCH_IDS, Journal
-from learner.schedule import Batch, epoch_batches, stage_of
+from learner.schedule import Batch, batches_per_epoch, epoch_batches, stage_of
 from learner.world_node import BatchSpec, LearnerRestarted, WorldError, WorldNode, log as world_log
 
 log = logging.getLogger("maic.world")
@@ -50,10 +49,6 @@ class Rewind(Exception):
     def __init__(self, slot: int):
         super().__init__(f"slot {slot}")
         self.slot = slot
-
-
-def batches_per_epoch(cfg: TrainConfig, count: int) -> int:
-    return math.ceil(count / cfg.batch_size)
 
 
 class Trainer:

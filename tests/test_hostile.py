@@ -119,7 +119,8 @@ def test_hostile_replays_and_broken_payloads_cost_no_batch(swarm, tmp_path, test
                 for raw in raws:
                     for p in variants(raw, b):
                         pub.put(p, attachment=b"hostile")
-                        sent[key.rsplit("/", 2)[-2] + "/" + key.rsplit("/", 1)[-1] if "/agent/" in key else key] += 1
+                        name = key.rsplit("/", 2)[-2] + "/" + key.rsplit("/", 1)[-1] if "/agent/" in key else key
+                        sent[name + ("/verbatim" if p is raw else "")] += 1
             time.sleep(0.1)
 
     s.wait_line(r"\[agent 0\] agent 0 of 5 up")
@@ -145,13 +146,18 @@ def test_hostile_replays_and_broken_payloads_cost_no_batch(swarm, tmp_path, test
     assert predicted == ev.predicted.tolist()
     text = s.text()
     assert "Traceback" not in text
-    episodes = sent[f"maic/{run}/world/episodes"]
+    episodes = sent[f"maic/{run}/world/episodes"] + sent[f"maic/{run}/world/episodes/verbatim"]
     g = load_graph(str(graph), n)
     for i in range(n):
         drops = drop_counts(text, f"agent {i}")
         assert drops.get("episodes") == episodes, (i, drops, episodes)  # every one, none twice, none silently
-        assert drops.get("msg", 0) >= sum(sent[f"{j}/msg"] for j in g.in_neighbours(i)), (i, drops, dict(sent))
-        assert drops.get("consensus", 0) >= sum(sent[f"{j}/consensus"] for j in g.in_neighbours(i)), (i, drops)
+        msgs = sum(sent[f"{j}/msg"] + sent[f"{j}/msg/verbatim"] for j in g.in_neighbours(i))
+        assert drops.get("msg", 0) >= msgs, (i, drops, dict(sent))
+        # every broken consensus payload is dropped; a verbatim replay of exact consensus's records is dropped
+        # once its batch has ended here, but changes nothing (records are idempotent, docs/WIRE.md) if it lands
+        # in the batch being run or the one just averaged, so verbatim replays are not all counted
+        broken = sum(sent[f"{j}/consensus"] for j in g.in_neighbours(i))
+        assert drops.get("consensus", 0) >= broken > 0, (i, drops, broken)
     assert drop_counts(text, "world").get("result", 0) > 0
 
 

@@ -131,17 +131,36 @@ def _per_agent(net, images, p0, mix, wcfg, actions):
 
 
 @pytest.mark.slow
-def test_training_through_the_swarm_raises_test_accuracy(swarm, tmp_path, test_set):
-    """Two short stages at f=8: the vectorized trainer's final test accuracy at this budget is 34-43% over seeds
-    0-7 from about 10% (at f=4 it was 14-23%, and one CI machine's floats gave 11.6%: too close to chance)."""
+def test_training_through_the_swarm_is_the_vectorized_trainers_bit_for_bit(swarm, tmp_path, test_set):
+    """Two short stages at f=8 through `maic swarm --train` and `maic train`: the same weights and optimizer state,
+    bit for bit (the agents draw the trainer's moves, agents/draws.py, and the learner replays them on the
+    trainer's path), and test accuracy rises (34-43% over seeds 0-7 from about 10% at this budget)."""
+    from deploy.cli import main as maic
+
     out = tmp_path / "run"
-    s = swarm("--train", "--agents", "2", "--graph", "complete", "--window", "8", "--train-subset", "4096", "--test-subset", "500",
+    recipe = ["--agents", "2", "--graph", "complete", "--window", "8", "--train-subset", "4096", "--test-subset", "500",
               "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.003", "--lr-policy", "0.003",
-              "--reward", "ce", "--out", str(out))
+              "--reward", "ce", "--threads", "1"]
+    s = swarm("--train", *recipe, "--out", str(out))
+    threads = torch.get_num_threads()
+    try:
+        assert maic(["train", *recipe, "--out", str(tmp_path / "train"), "--no-progress"]) == 0
+    finally:
+        torch.set_num_threads(threads)
     assert s.finish(timeout=150) == 0, s.text()
+    swarm_ck, train_ck = (torch.load(d / "last.pt", weights_only=False) for d in (out, tmp_path / "train"))
+    assert swarm_ck["model"].keys() == train_ck["model"].keys()
+    differ = [k for k in train_ck["model"] if not torch.equal(swarm_ck["model"][k], train_ck["model"][k])]
+    assert not differ, differ
+    state = (swarm_ck["optimizer"]["state"], train_ck["optimizer"]["state"])
+    assert state[0].keys() == state[1].keys()
+    assert all(torch.equal(state[0][p][k], state[1][p][k]) for p in state[1] for k in state[1][p])
+    trained = [json.loads(line) for line in (tmp_path / "train" / "metrics.jsonl").read_text().splitlines()]
     rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
     before, after = rows[0]["test_greedy"], rows[-1]["test_greedy"]
     assert after > before + 0.1, (before, after)
+    assert [r["train_accuracy"] for r in rows[1:]] == [r["train_accuracy"] for r in trained]
+    assert [r["test_greedy"] for r in rows[1:]] == [r["test_greedy"] for r in trained]
     # the learner replayed exactly what the agents did (on-policy: the same weights version), both stages
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
                     r"over (\d+) on-policy updates")[1]
