@@ -28,6 +28,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 from typing import Iterator, Sequence
 
 # what the server imports once (its import cost and memory are then shared by every child)
@@ -69,6 +70,7 @@ def _child(argv: list[str]) -> None:
     """Run in the forked child: a session of its own, default signals, then the command itself, through
     the `maic` script's own entry point (ENTRY, by name as an exec'd child finds it by its argv)."""
     os.setsid()
+    _name_process(argv)
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     module, _, name = ENTRY.partition(":")
@@ -78,6 +80,16 @@ def _child(argv: list[str]) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code if isinstance(code, int) else 0)
+
+
+def _name_process(argv: list[str]) -> None:
+    """Name the child by its role (`maic-agent-3`, `maic-learner`) where top and ps show it: the forked
+    children's command lines are all the server's. Linux keeps 15 bytes; elsewhere nothing happens."""
+    role = argv[0] if argv else "child"
+    if "--id" in argv[:-1]:
+        role += "-" + argv[argv.index("--id") + 1]
+    with contextlib.suppress(OSError):
+        Path("/proc/self/comm").write_text(f"maic-{role}"[:15])
 
 
 @contextlib.contextmanager

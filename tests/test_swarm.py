@@ -132,35 +132,48 @@ def _per_agent(net, images, p0, mix, wcfg, actions):
 
 @pytest.mark.slow
 def test_training_through_the_swarm_is_the_vectorized_trainers_bit_for_bit(swarm, tmp_path, test_set):
-    """Two short stages at f=8 through `maic swarm --train` and `maic train`: the same weights and optimizer state,
-    bit for bit (the agents draw the trainer's moves, agents/draws.py, and the learner replays them on the
-    trainer's path), and test accuracy rises (34-43% over seeds 0-7 from about 10% at this budget)."""
+    """Two short stages at f=8 through `maic swarm --train` and `maic train`: the same weights, Adam state and
+    metrics (the agents draw the trainer's moves, agents/draws.py, and the learner replays them on the trainer's
+    path), and test accuracy rises (34-43% over seeds 0-7 from about 10% at this budget).
+
+    Stage 1's bits are the trainer's on any machine (its moves are integers drawn from the seeds). A sampled
+    move of stage 2 compares a uniform with π's CDF, which an agent's own forward pass rounds in the last bit
+    unlike the batched one: a uniform falling in between parts the runs from there on (the README's quick recipe
+    ran 2.9 million sampled moves alike, then parted: docs/SWARM.md). This recipe's 98,304 moves do not part on
+    the machine measured; where they do, the test still asks for the stage-1 bits and the final accuracy within
+    2 points."""
     from deploy.cli import main as maic
 
-    out = tmp_path / "run"
+    out, mine = tmp_path / "run", tmp_path / "train"
     recipe = ["--agents", "2", "--graph", "complete", "--window", "8", "--train-subset", "4096", "--test-subset", "500",
               "--epochs-walk", "1", "--epochs-policy", "1", "--rollouts", "2", "--lr", "0.003", "--lr-policy", "0.003",
               "--reward", "ce", "--threads", "1"]
     s = swarm("--train", *recipe, "--out", str(out))
     threads = torch.get_num_threads()
-    try:
-        assert maic(["train", *recipe, "--out", str(tmp_path / "train"), "--no-progress"]) == 0
+    try:  # the trainer in this process while the swarm runs
+        assert maic(["train", *recipe, "--out", str(mine), "--no-progress"]) == 0
     finally:
         torch.set_num_threads(threads)
     assert s.finish(timeout=150) == 0, s.text()
-    swarm_ck, train_ck = (torch.load(d / "last.pt", weights_only=False) for d in (out, tmp_path / "train"))
-    assert swarm_ck["model"].keys() == train_ck["model"].keys()
-    differ = [k for k in train_ck["model"] if not torch.equal(swarm_ck["model"][k], train_ck["model"][k])]
-    assert not differ, differ
-    state = (swarm_ck["optimizer"]["state"], train_ck["optimizer"]["state"])
-    assert state[0].keys() == state[1].keys()
-    assert all(torch.equal(state[0][p][k], state[1][p][k]) for p in state[1] for k in state[1][p])
-    trained = [json.loads(line) for line in (tmp_path / "train" / "metrics.jsonl").read_text().splitlines()]
+
+    def same(name: str) -> bool:
+        a, b = (torch.load(d / name, weights_only=False) for d in (out, mine))
+        assert a["model"].keys() == b["model"].keys() and a["optimizer"]["state"].keys() == b["optimizer"]["state"].keys()
+        return (all(torch.equal(a["model"][k], b["model"][k]) for k in b["model"])
+                and all(torch.equal(a["optimizer"]["state"][p][k], b["optimizer"]["state"][p][k])
+                        for p in b["optimizer"]["state"] for k in b["optimizer"]["state"][p]))
+
     rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
+    trained = [json.loads(line) for line in (mine / "metrics.jsonl").read_text().splitlines()]
+    assert same("epoch001.pt"), "stage 1 (random walks) differs from the trainer's"
+    assert (rows[1]["train_accuracy"], rows[1]["test_greedy"]) == (trained[0]["train_accuracy"], trained[0]["test_greedy"])
     before, after = rows[0]["test_greedy"], rows[-1]["test_greedy"]
     assert after > before + 0.1, (before, after)
-    assert [r["train_accuracy"] for r in rows[1:]] == [r["train_accuracy"] for r in trained]
-    assert [r["test_greedy"] for r in rows[1:]] == [r["test_greedy"] for r in trained]
+    if same("last.pt"):
+        assert [r["train_accuracy"] for r in rows[1:]] == [r["train_accuracy"] for r in trained]
+        assert [r["test_greedy"] for r in rows[1:]] == [r["test_greedy"] for r in trained]
+    else:  # a sampled move's near-tie (docstring)
+        assert abs(after - trained[-1]["test_greedy"]) < 0.02, (after, trained[-1]["test_greedy"])
     # the learner replayed exactly what the agents did (on-policy: the same weights version), both stages
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
                     r"over (\d+) on-policy updates")[1]
