@@ -141,9 +141,10 @@ KINDS: dict[str, Kind] = {
         "poses": Tensor(I64, 3), "actions": Tensor(I64, 2), "log_prob": Tensor(F32, 1), "q": Tensor(F32, 2),
     }),
     "weights": Kind(1, {"version": int, "batch": int, "model_config": PLAIN_MAP, "tensors": TENSOR_MAP}),
-    "status": Kind(1, {
+    "status": Kind(2, {
         "version": int, "batch": int, "epoch": int, "stage": int, "updates": int, "loss": float, "reward": float,
         "logprob_gap": float, "q_gap": float, "staleness": int, "note": str,
+        "train_epoch": int, "train_correct": float, "train_seen": int,
     }),
     "outcome": Kind(1, {
         "batch": int, "ok": bool, "reason": str, "labels": Tensor(I64, 1), "predicted": Tensor(I64, 1),

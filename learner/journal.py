@@ -6,16 +6,18 @@ before the world acts on it:
 
     {"journal": "maic-world-journal", "version": 1, "run": {...}}   the header: which run this is
     {"start": k}                        the world's k-th start; its batch ids are k·10⁹, k·10⁹ + 1, ...
-    {"slot": s, "correct": x, "seen": B}   training batch s (its place in the schedule) ran: the sum of
-                                        its images' train accuracy and its image count. Written before
+    {"slot": s, "correct": x, "seen": B, "version": v}   training batch s (its place in the schedule)
+                                        ran on weights version v: the sum of its images' accuracy (the
+                                        agents' decisions) and its image count. Written before
                                         the batch's outcome goes out, so the learner can never have
                                         applied a batch that the journal lacks
     {"row": {...}}                      a row of swarm_metrics.jsonl (the test evaluation after an epoch)
     {"done": true}                      every update applied (the learner's checkpoint holds them all) and
                                         every row written: the world then tells the swarm to stop
 
-A batch run again writes its slot again (the same values: the swarm is deterministic; a different
-one is counted and logged). A world killed mid-append leaves a torn last line: it is ignored when
+A batch run again writes its slot again (on the same version the same values: the swarm is
+deterministic; a different one is counted and logged. A random walk's batch may run on the version
+before its slot, and then on another, with other decisions: learner/world_train.py). A world killed mid-append leaves a torn last line: it is ignored when
 read and cut off before the next append. Anything else that does not parse, or a header of another
 run, is a JournalError: one line for the user, nothing overwritten.
 """
@@ -75,6 +77,7 @@ class State:
     run: dict[str, Any]
     starts: int = 0
     slots: dict[int, tuple[float, int]] = field(default_factory=dict)
+    versions: dict[int, int] = field(default_factory=dict)  # the weights version each slot last ran on (−1: unknown)
     rows: dict[int, dict[str, Any]] = field(default_factory=dict)
     reruns: int = 0
     mismatches: int = 0
@@ -90,11 +93,11 @@ class State:
         if "start" in rec:
             self.starts = max(self.starts, int(rec["start"]))
         elif "slot" in rec:
-            s, value = int(rec["slot"]), (float(rec["correct"]), int(rec["seen"]))
+            s, value, v = int(rec["slot"]), (float(rec["correct"]), int(rec["seen"])), int(rec.get("version", -1))
             if s in self.slots:
                 self.reruns += 1
-                self.mismatches += int(self.slots[s] != value)
-            self.slots[s] = value
+                self.mismatches += int(self.slots[s] != value and self.versions[s] == v)
+            self.slots[s], self.versions[s] = value, v
         elif "row" in rec:
             self.rows[int(rec["row"]["epoch"])] = rec["row"]
         elif "done" in rec:
@@ -197,10 +200,10 @@ class Journal:
         self._append({"start": k})
         return k
 
-    def slot(self, s: int, correct: float, seen: int) -> None:
-        before = self.state.slots.get(s)
-        self._append({"slot": s, "correct": correct, "seen": seen})
-        if before is not None and before != (correct, seen):
+    def slot(self, s: int, correct: float, seen: int, version: int) -> None:
+        before, on = self.state.slots.get(s), self.state.versions.get(s)
+        self._append({"slot": s, "correct": correct, "seen": seen, "version": version})
+        if before is not None and before != (correct, seen) and on == version:
             log.warning("world journal: slot %d ran again with another result (%r, then %r): the run is not "
                         "deterministic here", s, before, (correct, seen))
 

@@ -32,3 +32,9 @@ def generalized_pg_loss(log_prob: torch.Tensor, r: torch.Tensor, baseline: bool 
     if baseline:
         advantage = advantage - advantage.mean(dim=1, keepdim=True)
     return -(log_prob * advantage + r).mean()
+
+
+def accuracy(q_bar: torch.Tensor, labels: torch.Tensor) -> float:
+    """A batch's train accuracy: q̄'s class (B, R) against the label, averaged over its B·R episodes (the
+    trainer's figure, and the swarm learner's from its replay: learner/server.py sums it as the trainer does)."""
+    return (q_bar.detach().argmax(-1) == labels[:, None]).float().mean().item()

@@ -37,6 +37,7 @@ from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 from learner import checkpoint, metrics, replay
 from learner.config import TrainConfig
+from learner.loss import accuracy
 from learner.schedule import stage_of
 from learner.tensorboard import open_writer
 from learner.train import make_optimizer, set_learning_rate
@@ -70,6 +71,8 @@ class LearnerNode(BusNode):
         if optimizer_state is not None and self.opt is not None:
             self.opt.load_state_dict(optimizer_state)
         self._last: dict[str, Any] = {"loss": 0.0, "reward": 0.0, "logprob_gap": 0.0, "q_gap": 0.0, "staleness": 0}
+        # the epoch's train accuracy from the replays, summed as learner/train.py sums it: (epoch, Σ accuracy·B, Σ B)
+        self.train_sums: tuple[int, float, int] = (-1, 0.0, 0)
         self._note = note
         self._checked = 0  # updates whose trajectories ran on the version being trained (staleness 0)
         self._worst_gap = 0.0  # the largest |recorded − replayed log p| among them
@@ -109,6 +112,9 @@ class LearnerNode(BusNode):
                    stage=int(data.get("stage", stage_of(cfg, 0))),
                    note=f"resumed from {path} at version {saved} ({saved} updates applied)")
         node.epoch = int(info.get("epoch_index", 0))
+        if "train_sums" in info:
+            e, c, n = info["train_sums"]
+            node.train_sums = (int(e), float(c), int(n))
         node.updates = int(info.get("updates", 0))
         node._last.update({k: data["metrics"][k] for k in node._last if k in data.get("metrics", {})})
         if "torch_rng" in data:  # (nothing here draws, but the checkpoint then holds what an undisturbed run's does)
@@ -208,8 +214,10 @@ class LearnerNode(BusNode):
         tensors = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
         self._weights_bytes = wire.encode("weights", self.run, 0, version=self.version, batch=self.last_batch,
                                           model_config=self.net.cfg.to_dict(), tensors=tensors)
+        e, correct, seen = self.train_sums
         self._status_bytes = wire.encode("status", self.run, 0, version=self.version, batch=self.last_batch,
-                                         epoch=self.epoch, stage=self.stage, updates=self.updates, note=note, **self._last)
+                                         epoch=self.epoch, stage=self.stage, updates=self.updates, note=note,
+                                         train_epoch=e, train_correct=correct, train_seen=seen, **self._last)
         self.pubs["weights"].put(self._weights_bytes)
         self.pubs["status"].put(self._status_bytes)
 
@@ -229,7 +237,8 @@ class LearnerNode(BusNode):
             log.info("learner: stop (%s) after %d updates; weights version %d", stop, self.updates, self.version)
             if self.training:
                 log.info("learner: replay check: max |recorded - replayed log p| = %.3g, max |recorded - replayed q| = %.3g "
-                         "over %d on-policy updates", self._worst_gap, self._worst_q_gap, self._checked)
+                         "over %d on-policy updates (of %d; the others' batches ran on an older version)", self._worst_gap,
+                         self._worst_q_gap, self._checked, self.updates)
             if self.training and self.updates and self._saved != self.version:
                 path = self.save(final=True)
                 log.info("learner: checkpoint %s", path)
@@ -320,7 +329,7 @@ class LearnerNode(BusNode):
                                [p["version"] for p in parts], ep["policy"])
             if int(traj.labels.min()) < 0 or int(traj.labels.max()) >= self.net.cfg.classes:
                 raise ValueError(f"batch {b}: labels outside 0..{self.net.cfg.classes - 1}")
-            if self.swarm.staleness == 0 and max(p["version"] for p in parts) != self.version:
+            if self.swarm.staleness == 0 and ep["policy"] != "uniform" and max(p["version"] for p in parts) != self.version:
                 raise ValueError(f"batch {b} ran on version {max(p['version'] for p in parts)}, not {self.version} "
                                  "(on-policy: a batch runs on the version it names, its slot)")
         except (ValueError, RuntimeError) as exc:
@@ -340,6 +349,9 @@ class LearnerNode(BusNode):
         rep.loss.backward()
         self.opt.step()
         g = replay.gaps(traj, rep)
+        e, correct, seen = self.train_sums if self.train_sums[0] == ep["epoch"] else (ep["epoch"], 0.0, 0)
+        B = len(traj.labels)  # the epoch's train accuracy, summed in the trainer's order and float64 (learner/train.py)
+        self.train_sums = (e, correct + accuracy(rep.out.q_bar, traj.labels) * B, seen + B)
         staleness = self.version - traj.version
         if staleness == 0:
             self._checked += 1
@@ -369,7 +381,7 @@ class LearnerNode(BusNode):
         """The core trainer's checkpoint (so `maic eval` reads it) plus the swarm's bookkeeping."""
         return checkpoint.payload(self.cfg, self.net, self.opt, self.epoch, dict(self._last), stage=self.stage,
                                   version=self.version, swarm={"batch": self.last_batch, "updates": self.updates,
-                                                               "epoch_index": self.epoch,
+                                                               "epoch_index": self.epoch, "train_sums": list(self.train_sums),
                                                                "checkpoint_every": max(1, self.swarm.checkpoint_every)})
 
     def save(self, epoch_file: bool = False, final: bool = False) -> Path:

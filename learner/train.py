@@ -24,7 +24,7 @@ from learner import checkpoint, metrics
 from learner.config import TrainConfig
 from learner.distributed import SINGLE, Group, from_environment
 from learner.evaluate import EVAL_POLICIES, evaluate
-from learner.loss import generalized_pg_loss, reward
+from learner.loss import accuracy, generalized_pg_loss, reward
 from learner.rollout import rollout
 from learner.schedule import batches_per_epoch, epoch_batches, learning_rate, stage_of
 from learner.tensorboard import Writer, open_writer
@@ -133,7 +133,7 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
                 loss = loss * (n / B)  # the processes' losses sum to the batch's
             loss.backward()
             part = torch.tensor([loss.item() * B, r.detach().mean().item() * n,
-                                 (out.q_bar.detach().argmax(-1) == labs[:, None]).float().mean().item() * n, n],
+                                 accuracy(out.q_bar, labs) * n, n],
                                 dtype=torch.float64)
         else:  # fewer images than processes: this one adds nothing to the sum
             part = torch.zeros(4, dtype=torch.float64)

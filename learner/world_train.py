@@ -95,8 +95,9 @@ class Trainer:
             if slot >= self.total:
                 self._catch_up(everything=True)
                 return True
-            self._catch_up()
-            if self.node.swarm.staleness == 0 and self.node.version != slot:  # on-policy: slot s runs on version s
+            overlap = k > 0 and self.batch_of(slot).policy == "uniform"  # a random walk's moves need no weights
+            self._catch_up(overlap=overlap)
+            if self.node.swarm.staleness == 0 and self.node.version != slot and not (overlap and self.node.version == slot - 1):
                 log.warning("the learner is at version %d, the schedule at slot %d: going on from slot %d",
                             self.node.version, slot, self.node.version)
                 slot = self._check_position(self.node.version)
@@ -118,7 +119,7 @@ class Trainer:
     def _journal_slot(self, spec: BatchSpec, res) -> None:
         B, R = spec.poses0.shape[:2]
         correct = (res.classes.view(B, R) == spec.labels[:, None]).float().mean().item() * B
-        self.journal.slot(spec.slot, correct, B)
+        self.journal.slot(spec.slot, correct, B, self.node.version)
 
     def batch_of(self, slot: int) -> Batch:
         """The schedule's batch at `slot` (learner/schedule.py; one epoch's batches made at a time)."""
@@ -165,12 +166,12 @@ class Trainer:
         log.warning("the learner could not apply slot %d: running the schedule again from it", slot)
         return slot
 
-    def _catch_up(self, everything: bool = False) -> None:
+    def _catch_up(self, everything: bool = False, overlap: bool = False) -> None:
         """Wait until at most --staleness run batches (none with `everything`) await the learner.
 
         Slot s is applied once the learner's version is above s; a status naming batch b or later at a
         version ≤ s says the learner gave batch b up (Rewind); the learner's death: LearnerRestarted."""
-        limit = 0 if everything else self.node.swarm.staleness
+        limit = 0 if everything else max(self.node.swarm.staleness, int(overlap))
         node = self.node
         while len(self.pending) > limit:
             slot, b = self.pending[0]
@@ -202,12 +203,7 @@ class Trainer:
     def _test_row(self, epoch: int) -> None:
         extra: dict[str, Any] = {}
         if epoch:
-            slots = [self.journal.state.slots[s] for s in range((epoch - 1) * self.per, epoch * self.per)]
-            correct, seen = 0.0, 0
-            for c, n in slots:  # summed in slot order, as an undisturbed run sums them
-                correct += c
-                seen += n
-            extra["train_accuracy"] = correct / max(seen, 1)
+            extra["train_accuracy"] = self._train_accuracy(epoch - 1)
         stage = stage_of(self.cfg, epoch - 1) if epoch else 1
         node = self.node
         acc, _ = node.evaluate(self.test_set.images, self.test_set.labels, self.test_poses, "greedy", node.swarm.episodes,
@@ -218,6 +214,21 @@ class Trainer:
         self._write_metrics()
         world_log.info("epoch %d (stage %d): version %d, %stest accuracy %.2f%%", epoch, stage, node.version,
                        f"train accuracy {100 * extra['train_accuracy']:.2f}%, " if "train_accuracy" in extra else "", 100 * acc)
+
+    def _train_accuracy(self, epoch: int) -> float:
+        """Epoch `epoch`'s train accuracy as the trainer reports it: from the learner's replays, under the
+        weights each update trains (its status, once every update of the epoch is in). The agents' own
+        decisions (the journal's) are the fallback, for a learner that does not report it."""
+        st = self.node.box.get(("status",))
+        if st is not None and st["train_epoch"] == epoch and st["train_seen"] == len(self.train_set):
+            return st["train_correct"] / st["train_seen"]
+        log.warning("the learner's status holds no train accuracy of epoch %d: the row takes the agents' decisions",
+                    epoch + 1)
+        correct, seen = 0.0, 0
+        for c, n in (self.journal.state.slots[s] for s in range(epoch * self.per, (epoch + 1) * self.per)):
+            correct += c
+            seen += n
+        return correct / max(seen, 1)
 
     def rows(self) -> list[dict[str, Any]]:
         return [self.journal.state.rows[e] for e in sorted(self.journal.state.rows)]

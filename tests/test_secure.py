@@ -296,8 +296,9 @@ def test_secure_swarm_trains(swarm, tmp_path):
     # a training run watched by the observer: the learner's status (loss, reward, version) reached the page
     assert seen.get("status", 0) >= 2 and seen.get("outcome", 0) >= 1, seen
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
-                    r"over (\d+) on-policy updates")[1]
-    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 3 * 256 // 64  # 3 epochs
+                    r"over (\d+) on-policy updates \(of (\d+);")[1]
+    # 3 epochs of 4 batches; the random walks' batches after each epoch's first may run a version behind
+    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and 6 <= int(m.group(3)) <= int(m.group(4)) == 12
     rows = [json.loads(line) for line in (out / "swarm_metrics.jsonl").read_text().splitlines()]
     assert [r["stage"] for r in rows][-1] == 2
     keys = s.wait_line(r"mutual TLS with the keys of (\S+),")[1].group(1)

@@ -174,10 +174,12 @@ def test_training_through_the_swarm_is_the_vectorized_trainers_bit_for_bit(swarm
         assert [r["test_greedy"] for r in rows[1:]] == [r["test_greedy"] for r in trained]
     else:  # a sampled move's near-tie (docstring)
         assert abs(after - trained[-1]["test_greedy"]) < 0.02, (after, trained[-1]["test_greedy"])
-    # the learner replayed exactly what the agents did (on-policy: the same weights version), both stages
+    # the learner replayed what the agents did (float noise where they ran its version): every sampled batch
+    # on-policy, random walks a version behind or not (learner/world_train.py overlaps them)
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
-                    r"over (\d+) on-policy updates")[1]
-    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4 and int(m.group(3)) == 2 * 4096 // 64
+                    r"over (\d+) on-policy updates \(of (\d+);")[1]
+    assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4
+    assert 4096 // 64 < int(m.group(3)) <= int(m.group(4)) == 2 * 4096 // 64
     # the swarm-trained checkpoint is a core checkpoint: the vectorized evaluator agrees with the swarm's test accuracy
     from learner.checkpoint import load_model
 

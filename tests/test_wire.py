@@ -39,7 +39,7 @@ def fields(kind: str) -> dict:
                            actions=t(6, G, dtype=torch.long), log_prob=t(G), q=t(G, 10)),
         "weights": dict(version=7, batch=2, model_config={"window": 4, "hidden": 64}, tensors={"a.weight": t(3, 2), "b": t(4)}),
         "status": dict(version=7, batch=2, epoch=0, stage=1, updates=3, loss=0.5, reward=-0.9, logprob_gap=0.0, q_gap=0.0,
-                       staleness=0, note=""),
+                       staleness=0, note="", train_epoch=0, train_correct=1.75, train_seen=2),
         "outcome": dict(batch=3, ok=True, reason="", labels=t(2, dtype=torch.long), predicted=t(G, dtype=torch.long),
                         agree=True, seconds=0.05),
         "control": dict(batch=3, command="abort", reason="agent 1 died"),
