@@ -73,8 +73,12 @@ def digest(folder: str | Path) -> dict[str, Any]:
     ckpt = {k: tensor_digest(data[k]) for k in ("model", "optimizer", "torch_rng", "stage", "epoch", "weights_version",
                                                 "metrics") if k in data}
     ckpt["swarm"] = {k: v for k, v in data.get("swarm", {}).items() if k != "batch"}  # the world's ids differ
+    if "metrics" in data:  # the last update's results, not its replay check (below)
+        ckpt["metrics"] = tensor_digest({k: v for k, v in data["metrics"].items() if k in ("loss", "reward")})
     rows = [comparable(json.loads(line)) for line in (folder / METRICS).read_text().splitlines() if line.strip()]
-    updates = [{k: v for k, v in json.loads(line).items() if k != "batch"}
+    # each update's results; not the world's batch ids, nor the replay check (staleness, gaps): in stage 1 the
+    # agents may run a batch on its slot's version or the one before, as timing has it (learner/world_train.py)
+    updates = [{k: v for k, v in json.loads(line).items() if k in ("slot", "version", "loss", "reward")}
                for line in (folder / UPDATES).read_text().splitlines() if line.strip()]
     return {"checkpoint": ckpt, "rows": rows, "updates": updates}
 

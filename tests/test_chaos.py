@@ -138,27 +138,34 @@ def test_the_journal_survives_a_torn_append_and_refuses_another_run(tmp_path):
     assert "threads" not in run and "swarm.hub" not in run and run["swarm.staleness"] == 0
     j = journal.Journal.create(tmp_path, run)
     assert j.start() == 1
-    j.slot(0, 5.0, 64)
-    j.slot(1, 7.5, 64)
+    j.slot(0, 5.0, 64, 0)
+    j.slot(1, 7.5, 64, 0)  # a random walk's batch on the version before its slot
     j.row({"epoch": 0, "stage": 1, "version": 0, "test_greedy": 0.5, "episodes_per_s": 123.0})
-    j.slot(1, 7.5, 64)  # run again (a learner restart): same result
+    j.slot(1, 7.5, 64, 0)  # run again (a learner restart) on the same version: the same result
+    j.slot(1, 6.0, 64, 1)  # and on the next version: the agents decide otherwise, which is no mismatch
     j.close()
     path = tmp_path / journal.FILE
     with open(path, "ab") as fh:
         fh.write(b'{"slot": 2, "corr')  # a world killed in the middle of an append
     state = journal.read(path)
-    assert (state.position, state.reruns, state.mismatches, state.starts) == (2, 1, 0, 1)
+    assert (state.position, state.reruns, state.mismatches, state.starts) == (2, 2, 0, 1)
+    assert state.versions == {0: 0, 1: 1}
     assert journal.comparable(state.rows[0]) == {"epoch": 0, "stage": 1, "version": 0, "test_greedy": 0.5}
     j = journal.Journal.resume(tmp_path, run)  # the torn line is cut off before anything is appended
     assert j.start() == 2
-    j.slot(2, 1.0, 64)
+    j.slot(2, 1.0, 64, 2)
     j.close()
     assert journal.read(path).position == 3 and path.read_text().count('{"slot": 2') == 1  # whole records only
     with pytest.raises(journal.JournalError, match="--seed 0 there, 1 here"):
         journal.Journal.resume(tmp_path, {**run, "seed": 1})
     path.write_text(path.read_text().replace('"start": 2', '"start": ', 1))
-    with pytest.raises(journal.JournalError, match="line 7 is corrupt"):
+    with pytest.raises(journal.JournalError, match="line 8 is corrupt"):
         journal.read(path)
+    other = journal.Journal.create(tmp_path / "other", run)
+    other.slot(0, 1.0, 64, 0)
+    other.slot(0, 2.0, 64, 0)  # the same version, another result: counted
+    other.close()
+    assert journal.read(tmp_path / "other" / journal.FILE).mismatches == 1
 
 
 def test_a_restarted_learner_drops_replays_of_the_slots_it_has_applied():

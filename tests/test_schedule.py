@@ -59,7 +59,7 @@ def world_batches(cfg, images, tmp_path) -> list[tuple]:
     node.evaluate = lambda *a, **k: (0.0, None)
     trainer = Trainer(node, cfg, images, images, torch.zeros(0), Journal.create(tmp_path / "world", {"test": 1}),
                       tmp_path / "world")
-    trainer._catch_up = lambda everything=False: trainer.pending.clear()
+    trainer._catch_up = lambda everything=False, overlap=False: trainer.pending.clear()
     trainer.run()
     return seen
 
