@@ -179,7 +179,7 @@ def test_training_through_the_swarm_is_the_vectorized_trainers_bit_for_bit(swarm
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
                     r"over (\d+) on-policy updates \(of (\d+);")[1]
     assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4
-    assert 4096 // 64 < int(m.group(3)) <= int(m.group(4)) == 2 * 4096 // 64
+    assert 4096 // 64 < int(m.group(3)) < int(m.group(4)) == 2 * 4096 // 64  # (<: stage 1 overlapped)
     # the swarm-trained checkpoint is a core checkpoint: the vectorized evaluator agrees with the swarm's test accuracy
     from learner.checkpoint import load_model
 
