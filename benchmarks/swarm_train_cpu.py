@@ -45,11 +45,10 @@ def timed(argv: list[str], log: Path) -> tuple[float, dict[str, float]]:
     with log.open("w") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
         while proc.poll() is None:
-            for name in os.listdir("/proc"):
-                if name.isdigit():
-                    got = cpu_of(int(name))
-                    if got and (got[0].startswith("maic-") or int(name) == proc.pid):
-                        seen[int(name)] = ("maic-supervisor" if int(name) == proc.pid else got[0], got[1])  # the last reading
+            for pid in (int(name) for name in os.listdir("/proc") if name.isdigit()):
+                got = cpu_of(pid)
+                if got and (got[0].startswith("maic-") or pid == proc.pid):
+                    seen[pid] = ("maic-supervisor" if pid == proc.pid else got[0], got[1])  # its last reading
             time.sleep(0.5)
     wall = time.perf_counter() - start
     if proc.returncode:

@@ -70,8 +70,8 @@ def digest(folder: str | Path) -> dict[str, Any]:
 
     folder = Path(folder)
     data = torch.load(folder / "last.pt", map_location="cpu", weights_only=True)
-    ckpt = {k: tensor_digest(data[k]) for k in ("model", "optimizer", "torch_rng", "stage", "epoch", "weights_version",
-                                                "metrics") if k in data}
+    ckpt = {k: tensor_digest(data[k]) for k in ("model", "optimizer", "torch_rng", "stage", "epoch", "weights_version")
+            if k in data}
     ckpt["swarm"] = {k: v for k, v in data.get("swarm", {}).items() if k != "batch"}  # the world's ids differ
     if "metrics" in data:  # the last update's results, not its replay check (below)
         ckpt["metrics"] = tensor_digest({k: v for k, v in data["metrics"].items() if k in ("loss", "reward")})

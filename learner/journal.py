@@ -17,8 +17,8 @@ before the world acts on it:
 
 A batch run again writes its slot again (on the same version the same values: the swarm is
 deterministic; a different one is counted and logged. A random walk's batch may run on the version
-before its slot, and then on another, with other decisions: learner/world_train.py). A world killed mid-append leaves a torn last line: it is ignored when
-read and cut off before the next append. Anything else that does not parse, or a header of another
+before its slot, and then on another, with other decisions: learner/world_train.py). A world killed
+mid-append leaves a torn last line: it is ignored when read and cut off before the next append. Anything else that does not parse, or a header of another
 run, is a JournalError: one line for the user, nothing overwritten.
 """
 from __future__ import annotations

@@ -247,9 +247,10 @@ def rollout(
     image_index = torch.arange(B, device=device).repeat_interleave(R * N)
     pose = poses0.reshape(rows, 2)
 
+    given = actions is not None and policy in ("uniform", "replay", "sample")
+    if (actions is None and policy == "replay") or (given and actions.shape != (T - 1, B, R, N)):
+        raise ValueError(f"{policy} needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")
     recorded = actions if policy == "sample" else None
-    if recorded is not None and recorded.shape != (T - 1, B, R, N):
-        raise ValueError(f"recorded moves need shape {(T - 1, B, R, N)}, got {tuple(recorded.shape)}")
     trains = agent_step.perception_trains(net)  # asked once: the parameters do not change mid-rollout
     if fast and sampled.applies(net, policy, trains, record_messages):
         q, log_prob, taken_moves, seen_poses = sampled.rollout(net, images, poses0, mix, cfg, generator, communicate, noise, recorded)
@@ -266,8 +267,6 @@ def rollout(
     if policy == "uniform" and actions is None:
         actions = uniform_actions(T, B, R, N, net.cfg.actions, generator, device)
     if known:
-        if actions is None or actions.shape != (T - 1, B, R, N):
-            raise ValueError(f"replay needs actions of shape {(T - 1, B, R, N)}, got {None if actions is None else tuple(actions.shape)}")
         moves = actions.reshape(T - 1, rows)
         all_poses = trajectory_poses(pose, moves, cfg, H, W)  # (T, rows, 2)
         percepts = perceive_rows(net, images, image_index.repeat(T), all_poses.reshape(T * rows, 2), f, decide, trains)

@@ -185,7 +185,8 @@ class Percepts:
 def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None,
            recorded: torch.Tensor | None = None):
-    """Pass A: the sampled episodes without autograd (or the `recorded` moves, agents/step.sample_move). (q (B, R, N, M), actions (T−1, rows), poses
+    """Pass A: the sampled episodes without autograd (taking the `recorded` moves where given, as the
+    swarm's learner does: agents/step.sample_move). (q (B, R, N, M), actions (T−1, rows), poses
     (T, B, R, N, 2), what the decision chain's backward needs: a dict of (T−1, rows, ·) records and
     the Percepts)."""
     # long because: the step loop and what it records for pass B read best in one piece

@@ -217,8 +217,8 @@ class Trainer:
 
     def _train_accuracy(self, epoch: int) -> float:
         """Epoch `epoch`'s train accuracy as the trainer reports it: from the learner's replays, under the
-        weights each update trains (its status, once every update of the epoch is in). The agents' own
-        decisions (the journal's) are the fallback, for a learner that does not report it."""
+        weights each update trains (its status, once every update of the epoch is in). Where the newest
+        status does not cover the whole epoch (none heard), the agents' own decisions, the journal's."""
         st = self.node.box.get(("status",))
         if st is not None and st["train_epoch"] == epoch and st["train_seen"] == len(self.train_set):
             return st["train_correct"] / st["train_seen"]
