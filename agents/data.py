@@ -41,10 +41,8 @@ import torch
 import torch.nn.functional as F
 
 from agents.idx import IDX_CLASSES, idx_files, read_idx
+from agents.sources import DATASETS, DEFAULT_DATA_DIR, FILE_SOURCES, data_dir  # noqa: F401 (data_dir: agents.data's API)
 
-DATASETS = ("mnist", "fashion-mnist", "kmnist", "cifar10")
-FILE_SOURCES = ("imagefolder", "npz")
-DEFAULT_DATA_DIR = "~/.cache/maic/data"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 
 
@@ -67,10 +65,6 @@ class ImageSet:
         if not count or count >= len(self):
             return self
         return ImageSet(self.images[:count], self.labels[:count], self.classes, self.name, self.class_names)
-
-
-def data_dir(explicit: str | os.PathLike | None = None) -> Path:
-    return Path(explicit or os.environ.get("MAIC_DATA_DIR") or DEFAULT_DATA_DIR).expanduser()
 
 
 def _torchvision_class(name: str):

@@ -105,7 +105,7 @@ def _images(dataset: str, split: str, data_dir: str | None, download: bool):
 
 
 def _task_args(dataset, split, data_dir, download, subset):
-    from agents.data import data_dir as resolve_dir
+    from agents.sources import data_dir as resolve_dir
 
     # the folder resolved before the cache, so a changed MAIC_DATA_DIR is not served stale data
     data = _images(dataset, split, str(resolve_dir(data_dir)), download).subset(subset or None)

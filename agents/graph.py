@@ -14,10 +14,12 @@ import random
 import re
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import networkx as nx
-import torch
+
+if TYPE_CHECKING:  # torch is imported where a matrix is made: a graph is read and checked without it
+    import torch
 
 
 class GraphError(ValueError):
@@ -122,18 +124,22 @@ class Graph:
             raise _fail(self.source, _unreachable(self))
         return nx.diameter(self.to_networkx())
 
-    def mix_matrix(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """(n, n) averaging matrix: row i is 1/in_degree(i) at i's in-neighbours, so d̄ = W @ d."""
-        w = torch.zeros(self.n, self.n, dtype=dtype)
+    def mix_matrix(self, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """(n, n) averaging matrix (float32 unless `dtype`): row i is 1/in_degree(i) at i's in-neighbours, so d̄ = W @ d."""
+        import torch
+
+        w = torch.zeros(self.n, self.n, dtype=dtype or torch.float32)
         for i, ins in enumerate(self._ins):
             if ins:
                 w[i, list(ins)] = 1.0 / len(ins)
         return w
 
-    def local_mix(self, i: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """(1, in_degree(i)) averaging row for a process that holds only agent i's inbox."""
+    def local_mix(self, i: int, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """(1, in_degree(i)) averaging row (float32 unless `dtype`) for a process that holds only agent i's inbox."""
+        import torch
+
         k = self.in_degree(i)
-        return torch.full((1, k), 1.0 / k if k else 0.0, dtype=dtype)
+        return torch.full((1, k), 1.0 / k if k else 0.0, dtype=dtype or torch.float32)
 
     def to_json(self) -> str:
         """The JSON file format of docs/GRAPHS.md, one edge per line so diffs stay readable."""

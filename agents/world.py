@@ -10,11 +10,12 @@ import math
 
 import torch
 
+from agents.layouts import LAYOUTS, parse_layout
+
 # Action indices; the motion table holds (dy, dx) per action in units of the stride.
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 _MOVES = torch.tensor([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=torch.long)
 
-LAYOUTS = ("inner", "inner-random", "centre", "corners", "spread", "random")
 
 
 def observe(images: torch.Tensor, image_index: torch.Tensor, poses: torch.Tensor, window: int) -> torch.Tensor:
@@ -45,21 +46,6 @@ def normalise_pose(poses: torch.Tensor, height: int, width: int, window: int) ->
     """Poses scaled to [-1, 1] per axis, the input of the pose embedding λ."""
     span = torch.tensor([max(height - window, 1), max(width - window, 1)], dtype=torch.float32, device=poses.device)
     return poses.float() / span * 2.0 - 1.0
-
-
-def parse_layout(layout: str) -> list[tuple[int, int]] | None:
-    """An explicit layout "y,x;y,x;..." as a list of poses, or None for a named layout."""
-    if layout in LAYOUTS:
-        return None
-    try:
-        poses = [tuple(int(v) for v in part.split(",")) for part in layout.split(";") if part.strip()]
-    except ValueError:
-        poses = []
-    if not poses or any(len(p) != 2 for p in poses):
-        raise ValueError(
-            f"initial layout {layout!r} is neither one of {', '.join(LAYOUTS)} nor a list 'y,x;y,x;...'"
-        )
-    return [(p[0], p[1]) for p in poses]
 
 
 def _explicit_poses(poses: list[tuple[int, int]], agents: int, hi_y: int, hi_x: int) -> torch.Tensor:

@@ -20,24 +20,29 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 import msgpack
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 log = logging.getLogger("maic.bus")
 
+# The wire's dtypes, little-endian whatever the host. torch is not imported here: a process that only routes,
+# watches or supervises (`maic swarm`'s supervisor, `maic watch`) never loads it; tensors decode to torch
+# tensors where torch is loaded (any process holding one), to NumPy arrays in the others.
 DTYPES = {
-    "float32": (np.dtype("<f4"), torch.float32),
-    "float64": (np.dtype("<f8"), torch.float64),
-    "int64": (np.dtype("<i8"), torch.int64),
-    "int32": (np.dtype("<i4"), torch.int32),
-    "uint8": (np.dtype("u1"), torch.uint8),
+    "float32": np.dtype("<f4"),
+    "float64": np.dtype("<f8"),
+    "int64": np.dtype("<i8"),
+    "int32": np.dtype("<i4"),
+    "uint8": np.dtype("u1"),
 }
-_TORCH_NAMES = {t: name for name, (_, t) in DTYPES.items()}
 
 MODES = ("train", "eval")
 CONSENSUS = ("exact", "ratio")  # how a batch's agents agree: records relayed until all N are held, or ratio consensus
@@ -54,21 +59,23 @@ class WireError(ValueError):
 
 
 def encode_tensor(t: torch.Tensor | np.ndarray) -> dict[str, Any]:
-    if isinstance(t, torch.Tensor):
-        name = _TORCH_NAMES.get(t.dtype)
-        if name is None:
+    torch = sys.modules.get("torch")  # a torch tensor exists only where torch is loaded
+    if torch is not None and isinstance(t, torch.Tensor):
+        name = str(t.dtype).removeprefix("torch.")
+        if name not in DTYPES:
             raise WireError(f"cannot send a {t.dtype} tensor (dtypes: {', '.join(DTYPES)})")
         array = t.detach().cpu().contiguous().numpy()
     else:
         array = np.asarray(t)
-        name = next((n for n, (d, _) in DTYPES.items() if d == array.dtype.newbyteorder("<")), None)
+        name = next((n for n, d in DTYPES.items() if d == array.dtype.newbyteorder("<")), None)
         if name is None:
             raise WireError(f"cannot send a {array.dtype} array (dtypes: {', '.join(DTYPES)})")
-    data = np.ascontiguousarray(array, dtype=DTYPES[name][0]).tobytes()
+    data = np.ascontiguousarray(array, dtype=DTYPES[name]).tobytes()
     return {"dtype": name, "shape": list(array.shape), "data": data}
 
 
 def decode_tensor(obj: Any, where: str = "tensor") -> torch.Tensor:
+    """A torch tensor (a NumPy array in a process that has not loaded torch: see DTYPES)."""
     if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
         raise WireError(f"{where}: not a tensor map {{dtype, shape, data}}")
     name, shape, data = obj["dtype"], obj["shape"], obj["data"]
@@ -78,12 +85,13 @@ def decode_tensor(obj: Any, where: str = "tensor") -> torch.Tensor:
         raise WireError(f"{where}: shape must be a list of non-negative integers, got {shape!r}")
     if not isinstance(data, bytes):
         raise WireError(f"{where}: data must be bytes")
-    np_dtype, _ = DTYPES[name]
+    np_dtype = DTYPES[name]
     count = math.prod(shape)
     if len(data) != count * np_dtype.itemsize:
         raise WireError(f"{where}: {len(data)} bytes for shape {shape} of {name} (expected {count * np_dtype.itemsize})")
-    array = np.frombuffer(data, dtype=np_dtype).reshape(shape)
-    return torch.from_numpy(array.astype(np_dtype.newbyteorder("="), copy=True))
+    array = np.frombuffer(data, dtype=np_dtype).reshape(shape).astype(np_dtype.newbyteorder("="), copy=True)
+    torch = sys.modules.get("torch")
+    return torch.from_numpy(array) if torch is not None else array
 
 
 # --------------------------------------------------------------------------------------- schemas
@@ -188,8 +196,8 @@ def _check_field(spec: Any, value: Any, where: str) -> Any:
         t = decode_tensor(value, where)
         if value["dtype"] not in spec.dtypes:
             raise WireError(f"{where}: dtype {value['dtype']} (schema: {' or '.join(spec.dtypes)})")
-        if t.dim() != spec.ndim:
-            raise WireError(f"{where}: {t.dim()}-d tensor of shape {list(t.shape)} (schema: {spec.ndim}-d)")
+        if t.ndim != spec.ndim:
+            raise WireError(f"{where}: {t.ndim}-d tensor of shape {list(t.shape)} (schema: {spec.ndim}-d)")
         return t
     if spec == TENSOR_MAP:
         if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):

@@ -15,26 +15,34 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from agents.data import DataError
-from agents.graph import GraphError
 from agents.swarm_config import ConfigError
-from bus.session import BusError
 from bus.wire import POLICIES
 from deploy import experiment_cli, keys, swarm_cli
-from deploy.capacity import CapacityError
 from deploy.flags import Parser, add_config_flags, check_eval_flags, config_from_args, eval_flags, write_predictions
 from deploy.watch import cli as watch_cli
-from learner.checkpoint import CheckpointError
 from learner.config import TrainConfig
-from learner.tensorboard import TensorBoardMissing
-from learner.world_node import WorldError
 
 __version__ = "0.1.0"  # the fallback of --version without installed metadata; pyproject.toml's version
-USER_ERRORS = (DataError, GraphError, CheckpointError, CapacityError, ValueError, FileNotFoundError, FileExistsError, BusError, WorldError,
-               TensorBoardMissing, keys.KeysMissing)
+# The errors a user can fix, as module:class. Named, not imported: importing their modules would load torch into
+# every `maic` process, the swarm's supervisor included (tests/test_architecture.py keeps it out); an error can only
+# come from a module that was imported, so the classes of the loaded modules are all there is to catch.
+USER_ERRORS = ("agents.data:DataError", "agents.graph:GraphError", "learner.checkpoint:CheckpointError",
+               "deploy.capacity:CapacityError", "bus.session:BusError", "learner.world_node:WorldError",
+               "learner.tensorboard:TensorBoardMissing", "deploy.keys:KeysMissing")
+BUILTIN_USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError)
 HINTS = {  # the fix, where the exception's own message names only the cause
-    WorldError: "check that every process runs with the same --run and --hub, or raise --join-timeout",
+    "learner.world_node:WorldError": "check that every process runs with the same --run and --hub, or raise --join-timeout",
 }
+
+
+def _loaded(name: str) -> type | None:
+    module, cls = name.split(":")
+    return getattr(sys.modules[module], cls) if module in sys.modules else None
+
+
+def user_error(exc: BaseException) -> bool:
+    """Whether `exc` is one a user can fix (USER_ERRORS of the loaded modules, or BUILTIN_USER_ERRORS)."""
+    return isinstance(exc, BUILTIN_USER_ERRORS) or any(isinstance(exc, c) for c in map(_loaded, USER_ERRORS) if c)
 
 
 def version() -> str:
@@ -214,8 +222,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     try:
         return args.func(args)
-    except USER_ERRORS as exc:
-        hint = next((h for cls, h in HINTS.items() if isinstance(exc, cls)), "")
+    except Exception as exc:
+        if not user_error(exc):
+            raise
+        hint = next((h for name, h in HINTS.items() if (cls := _loaded(name)) and isinstance(exc, cls)), "")
         line = " ".join(str(exc).split())  # one line, whatever the message held
         print(f"maic: error: {line}" + (f"; {hint}" if hint else ""), file=sys.stderr)
         return 2

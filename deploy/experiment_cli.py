@@ -44,7 +44,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     for name in names:
         budget = args.budget
         if args.layout:
-            from agents.world import LAYOUTS, parse_layout
+            from agents.layouts import LAYOUTS, parse_layout
             from deploy.experiments import get
 
             if parse_layout(args.layout) is not None:  # raises on nonsense; explicit poses fix N

@@ -13,7 +13,7 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Sequence
 
-from agents.data import data_dir
+from agents.sources import data_dir
 from agents.swarm_config import GROUPS, ConfigError
 from bus.wire import POLICIES
 from learner.config import TrainConfig

@@ -57,6 +57,16 @@ def start_early() -> None:
     _announce()
 
 
+def stop() -> None:
+    """Stop the server and reap it, once the supervisor has reaped its children: no process of the swarm
+    outlives the supervisor (the server would exit by itself when the supervisor's end of its pipe closes,
+    but only after the supervisor, a moment that a busy machine stretches)."""
+    server = multiprocessing.forkserver._forkserver
+    if getattr(server, "_forkserver_pid", None) is not None:
+        with contextlib.suppress(OSError, AttributeError):  # (multiprocessing's own stop, private since 3.4)
+            server._stop()
+
+
 def _announce() -> None:
     """Log the server's pid once, in the children's words, so that whoever collects pids sees it too."""
     global _announced

@@ -37,6 +37,7 @@ from bus.session import close_session, free_port, open_session
 from deploy import capacity
 from deploy.capacity import oom_hint
 from deploy.forkserver import Forked, start_early
+from deploy.forkserver import stop as stop_fork_server
 from deploy.plan import FILE as PLAN_FILE
 from deploy.plan import SwarmPlan
 
@@ -264,5 +265,7 @@ def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -
         return rc
     finally:
         close_session(session)
+        if swarm.start == "fork":
+            stop_fork_server()
         if plan.mode != "train":
             shutil.rmtree(folder, ignore_errors=True)

@@ -103,7 +103,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         if args.agents is not None and args.agents < 1:
             raise ConfigError(f"--agents {args.agents}: must be at least 1")
         args.eval = str(resolve_model(args.eval))
-        cfg = TrainConfig.from_dict(checkpoint.load(args.eval)["config"])
+        cfg = TrainConfig.from_dict(checkpoint.read_plain(args.eval)["config"])  # (torch-free: the supervisor needs none)
         cfg.data_dir = args.data_dir or cfg.data_dir
         cfg.test_subset, cfg.seed, cfg.threads = args.test_subset, args.seed, args.threads
     else:

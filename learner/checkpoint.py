@@ -8,15 +8,20 @@ replaces stays as `<name>.prev.pt`, which `load_latest` falls back to when the n
 """
 from __future__ import annotations
 
+import collections
 import os
+import pickle
+import zipfile
 from pathlib import Path
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from agents.config import DictConfig, ModelConfig
-from agents.net import AgentNet
 from learner import metrics
+
+if TYPE_CHECKING:  # torch is imported by the functions that read or write one: naming the files needs none of it
+    import torch
+
+    from agents.net import AgentNet
 
 FORMAT = "maic-checkpoint"
 VERSION = 1
@@ -44,6 +49,8 @@ def sync_folder(folder: str | os.PathLike) -> None:
 def save(path: str | os.PathLike, payload: dict[str, Any], keep_previous: bool = False) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    import torch
+
     tmp = path.with_suffix(path.suffix + ".tmp")
     with open(tmp, "wb") as fh:
         torch.save({"format": FORMAT, "version": VERSION, **payload}, fh)
@@ -73,10 +80,53 @@ def load_latest(path: str | os.PathLike) -> tuple[Path, dict[str, Any], str]:
             raise CheckpointError(f"{newest}; and {older}") from None
 
 
+def read_plain(path: str | os.PathLike) -> dict[str, Any]:
+    """A checkpoint's plain entries (config, model_config, epoch, metrics, ...), its tensors as None, read
+    without torch: what a process that plans but computes nothing (the swarm's supervisor) needs from a
+    checkpoint, without the 2-3 s and ~280 MB of importing torch. torch.save's zip holds one pickle of the
+    payload; it is unpickled with tensors stubbed and nothing but containers and torch's tensor-rebuild
+    functions allowed (as weights_only allows no more), and falls back to `load` on anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            name = next(n for n in zf.namelist() if n.endswith("/data.pkl") and n.count("/") == 1)
+            data = _PlainUnpickler(zf.open(name)).load()
+    except Exception:  # not a zip, another layout, a class we do not stub: the full reader says what is wrong
+        return load(path)
+    if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("version") != VERSION:
+        return load(path)
+    return data
+
+
+class _PlainUnpickler(pickle.Unpickler):
+    """pickle.Unpickler over torch.save's data.pkl: tensors and storages become None; only containers are built."""
+
+    SAFE = {("collections", "OrderedDict"): collections.OrderedDict, ("builtins", "set"): set,
+            ("builtins", "frozenset"): frozenset, ("builtins", "slice"): slice}
+
+    def find_class(self, module: str, name: str):
+        if (module == "torch._utils" and name.startswith("_rebuild_")) or (module == "torch" and name.endswith("Storage")):
+            return _none
+        if (module, name) in self.SAFE:
+            return self.SAFE[module, name]
+        raise pickle.UnpicklingError(f"{module}.{name} is not plain data")
+
+    def persistent_load(self, pid):
+        return None
+
+
+def _none(*args: Any, **kwargs: Any) -> None:
+    return None
+
+
 def load(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint")
+    import torch
+
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
@@ -135,6 +185,8 @@ def payload(
     if version is not None:
         out["weights_version"] = version
     if rng:
+        import torch
+
         out["torch_rng"] = torch.get_rng_state()
     out["metrics"] = row
     out.update(extra)
@@ -148,6 +200,8 @@ def restore(state: dict[str, Any], model: torch.nn.Module, optimizer: torch.opti
     saved, metrics rows past its epoch cut from `log`. Returns the number of epochs done."""
     model.load_state_dict(state["model"])
     if "torch_rng" in state:
+        import torch
+
         torch.set_rng_state(state["torch_rng"])
     if optimizer is not None:
         optimizer.load_state_dict(state["optimizer"])
@@ -159,6 +213,8 @@ def restore(state: dict[str, Any], model: torch.nn.Module, optimizer: torch.opti
 
 def load_model(path: str | os.PathLike) -> tuple[AgentNet, dict[str, Any]]:
     """The network of a checkpoint (in eval mode) and the whole checkpoint dict."""
+    from agents.net import AgentNet
+
     data = load(path)
     net = AgentNet(ModelConfig.from_dict(data["model_config"]))
     net.load_state_dict(data["model"])

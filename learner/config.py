@@ -11,12 +11,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.config import DictConfig, ModelConfig, WorldConfig
-from agents.data import DATASETS, FILE_SOURCES
 from agents.graph import Graph, load_graph
+from agents.layouts import LAYOUTS, parse_layout
+from agents.sources import DATASETS, FILE_SOURCES
 from agents.swarm_config import ConfigError, check_fields
-from agents.world import LAYOUTS, parse_layout
-from learner.distributed import GRADIENT_SUMS
-from learner.loss import REWARDS
+
+# the choices of two options, here (torch-free) for the options' checks; learner/loss.py and learner/distributed.py
+# implement them
+REWARDS = ("l2", "l2-softmax", "ce")
+GRADIENT_SUMS = ("auto", "shared-memory", "all-reduce")
 
 LR_SCHEDULES = ("constant", "cosine")
 POLICY_TRAINS = ("decision", "all")
@@ -124,6 +127,8 @@ class TrainConfig(DictConfig):
 
 def check_device(device: str) -> None:
     """--device: cpu, cuda, cuda:N or mps, and only one this machine has."""
+    if device == "cpu":  # (the default: no torch import, which a supervisor checking the options does not need)
+        return
     import torch
 
     try:

@@ -23,9 +23,8 @@ from typing import Any, Callable
 import torch
 import torch.distributed as dist
 
+from learner.config import GRADIENT_SUMS
 from learner.host_sum import HostSum
-
-GRADIENT_SUMS = ("auto", "shared-memory", "all-reduce")
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-REWARDS = ("l2", "l2-softmax", "ce")
+from learner.config import REWARDS
 
 
 def reward(q_bar: torch.Tensor, labels: torch.Tensor, kind: str = "l2") -> torch.Tensor:

@@ -8,7 +8,8 @@ suite did not run).
 The swarm fixtures: `swarm` starts `maic swarm ...` in the background (tests/support/swarm.py) and
 checks that no process is left behind; `checkpoint` is one small trained checkpoint for the whole
 session; `test_set` the MNIST test set. Slow tests (processes, training) are marked `slow`:
-`python -m pytest -m "not slow"` is the quick tier.
+`python -m pytest -m "not slow" -n auto` is the quick tier; `-n auto` (pytest-xdist, the README's command) spreads
+the tests over the cores, slow ones first, with the tests of one expensive fixture in one worker.
 """
 from __future__ import annotations
 
@@ -83,6 +84,27 @@ def pytest_collection_modifyitems(config, items):
                 if PROCESS_FIXTURES & set(getattr(item, "fixturenames", ())) and item.get_closest_marker("slow") is None]
     if unmarked:
         raise pytest.UsageError(f"mark these @pytest.mark.slow (they use {sorted(PROCESS_FIXTURES)}): {unmarked}")
+    _schedule_for_workers(items)
+
+
+# an expensive session fixture: its tests run in one xdist worker, so that it is built once per run
+SHARED_ONCE = ("undisturbed",)
+
+
+def _schedule_for_workers(items) -> None:
+    """For `pytest -n auto --dist loadgroup` (the README's command): slow tests first, so the quick ones fill the
+    workers' tails instead of one long test ending the run alone; and the tests that share a module-scoped
+    fixture, or a SHARED_ONCE session fixture, in one xdist group (one worker), so the fixture is built once.
+    Without xdist the marks do nothing and only the order changes (tests are independent of it)."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: file order within each tier
+    for item in items:
+        names = set(getattr(item, "fixturenames", ()))
+        shared = [n for n in SHARED_ONCE if n in names]
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs if info is not None else {}
+        module_scoped = any(d and d[-1].scope == "module" for n, d in defs.items() if n in names)
+        if shared or module_scoped:
+            item.add_marker(pytest.mark.xdist_group(shared[0] if shared else item.module.__name__))
 
 
 # ------------------------------------------------------------------------------------ swarms

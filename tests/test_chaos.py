@@ -55,7 +55,8 @@ def test_a_whole_swarm_sigkill_then_resume_ends_with_the_undisturbed_bits(undist
     rep = chaos.run(ARGS, out, whole_swarm_at=2.0, timeout=300)
     _same(rep, out, undisturbed)
     assert [k["victim"] for k in rep.kills] == ["everything"]
-    assert "maic swarm: resuming last.pt at version" in rep.text
+    # last.prev.pt when the kill fell between a checkpoint's two renames (learner/checkpoint.save): both are resumable
+    assert re.search(r"maic swarm: resuming last(\.prev)?\.pt at version \d+", rep.text), rep.text[-3000:]
 
 
 # ---------------------------------------------------------------------------------- run folders

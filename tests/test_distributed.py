@@ -49,21 +49,21 @@ def runs(tmp_path_factory, mnist_dir):
     base = tmp_path_factory.mktemp("dp")
     # the reference, one process: the same command run here (in a subprocess it cost one more torch import, ~3 s)
     assert main(["train", *ARGS, "--data-dir", str(mnist_dir), "--out", str(base / "one"), "--epochs-walk", "2"]) == 0
-    two = maic_train(base / "two", "--epochs-walk", "2", "--nproc", "2", data=mnist_dir)
-    maic_train(base / "resumed", "--epochs-walk", "1", "--epochs-policy", "0", "--nproc", "2", data=mnist_dir)
-    maic_train(base / "resumed", "--epochs-walk", "2", "--nproc", "2", "--resume", data=mnist_dir)
-    return base, two
+    # two processes, stopped after epoch 1 and resumed: the resumed command crosses from stage 1 to stage 2 in
+    # one run, the first from nothing to a checkpoint (an uninterrupted two-process run adds no transition)
+    maic_train(base / "two", "--epochs-walk", "1", "--epochs-policy", "0", "--nproc", "2", data=mnist_dir)
+    resumed = maic_train(base / "two", "--epochs-walk", "2", "--nproc", "2", "--resume", data=mnist_dir)
+    return base, resumed
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["two", "resumed"])
-def test_two_processes_make_the_updates_of_one(runs, name):
+def test_two_processes_make_the_updates_of_one(runs):
     base, _ = runs
-    want, got = weights(base / "one" / "last.pt"), weights(base / name / "last.pt")
+    want, got = weights(base / "one" / "last.pt"), weights(base / "two" / "last.pt")
     worst = max((want[k] - got[k]).abs().max().item() for k in want)
     assert worst < 1e-4, worst  # float rounding only: the gradient sum is taken in another order
     assert any((want[k] - weights(base / "one" / "epoch001.pt")[k]).abs().max() > 1e-3 for k in want)  # it trained
-    a, b = rows(base / "one" / "metrics.jsonl"), rows(base / name / "metrics.jsonl")
+    a, b = rows(base / "one" / "metrics.jsonl"), rows(base / "two" / "metrics.jsonl")
     assert [r["epoch"] for r in b] == [1, 2, 3]  # one row per epoch: written by rank 0 only
     assert [r["processes"] for r in a] == [1, 1, 1] and [r["processes"] for r in b] == [2, 2, 2]
     for x, y in zip(a, b):
@@ -74,7 +74,7 @@ def test_two_processes_make_the_updates_of_one(runs, name):
 
 @pytest.mark.slow
 def test_rank_zero_alone_reports_and_writes(runs):
-    base, two = runs
-    assert two.stdout.strip().splitlines() == [str(base / "two" / "last.pt")]  # one path, not one per process
-    assert two.stderr.count("epoch 3 (stage 2)") == 1
+    base, resumed = runs
+    assert resumed.stdout.strip().splitlines() == [str(base / "two" / "last.pt")]  # one path, not one per process
+    assert resumed.stderr.count("epoch 3 (stage 2)") == 1
     assert sorted(p.name for p in (base / "two").glob("*.pt")) == ["epoch001.pt", "epoch002.pt", "epoch003.pt", "last.pt"]

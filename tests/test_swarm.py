@@ -15,6 +15,7 @@ import re
 import signal
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -324,6 +325,10 @@ def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
     # 10,000 images in batches of 8 episodes: still running when the signal comes, however fast the machine
     s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000", "--episodes", "8")
     s.wait_line(r"\[agent 1\] agent 1: weights version")
+    # the supervisor plans, starts and watches, and computes nothing: it never loads torch (~280 MB, 2-3 s of CPU)
+    maps = Path(f"/proc/{s.proc.pid}/maps").read_text()
+    assert "libtorch" not in maps and "libc10" not in maps
+    assert "libtorch" in Path(f"/proc/{s.pid('agent 1')}/maps").read_text()  # (its agents do)
     s.proc.send_signal(signal.SIGINT)
     assert s.finish(timeout=30) == 130
     s.wait_line(r"interrupted: shutting the swarm down")
