@@ -198,6 +198,7 @@ class WorldNode(BusNode):
                 raise LearnerRestarted()
             b = self.next_batch
             self.next_batch += 1
+            self._name_newest_weights(spec)
             out = self._attempt(b, spec)
             if isinstance(out, BatchResult):
                 return out
@@ -209,6 +210,15 @@ class WorldNode(BusNode):
             log.warning("batch %d failed: %s%s", b, out, "; running it again" if attempt < self.swarm.retries else "")
             self.fail_batch(b, spec, out)
         raise WorldError(f"an episode batch failed {self.swarm.retries + 1} times; last: {out}")
+
+    def _name_newest_weights(self, spec: BatchSpec) -> None:
+        """A training batch names the learner's newest version up to its slot: an overlapped random walk
+        (learner/world_train.py) names slot − 1 while the learner applies it, and an agent restarted since
+        can fetch only the newest weights (the learner's queryable), so a run again of that batch must name
+        those (the update is the learner's replay either way: the same bits)."""
+        st = self.box.get(("status",))
+        if spec.mode == "train" and st is not None and self.version < st["version"] <= spec.slot:
+            self.version = st["version"]
 
     def fail_batch(self, b: int, spec: BatchSpec | None, reason: str) -> None:
         """Abort batch b on the bus: the agents drop it, and so does the learner (a failed outcome)."""
