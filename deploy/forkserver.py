@@ -31,8 +31,11 @@ import sys
 from pathlib import Path
 from typing import Iterator, Sequence
 
-# what the server imports once (its import cost and memory are then shared by every child)
+# what the server imports once (its import cost and memory are then shared by every child); a training's
+# server imports torch._dynamo first, which torch.optim's first optimizer imports (1.6-1.8 s of CPU, the
+# learner's alone): an evaluation has no optimizer, so its server skips it
 PRELOAD = ["deploy.forkserver_preload"]
+TRAINING_PRELOAD = ["torch._dynamo", *PRELOAD]
 
 log = logging.getLogger("maic.swarm")
 
@@ -41,18 +44,18 @@ _context = None
 _announced = False
 
 
-def context():
+def context(training: bool = True):
     """The forkserver context, made once per supervisor (the server starts with the first child)."""
     global _context
     if _context is None:
         _context = multiprocessing.get_context("forkserver")
-        _context.set_forkserver_preload(PRELOAD)
+        _context.set_forkserver_preload(TRAINING_PRELOAD if training else PRELOAD)
     return _context
 
 
-def start_early() -> None:
+def start_early(training: bool = True) -> None:
     """Start the server now (it preloads while the supervisor opens the hub and writes the plan)."""
-    context()
+    context(training)
     multiprocessing.forkserver.ensure_running()
     _announce()
 

@@ -1,11 +1,10 @@
 """What the fork server imports once for every child of a swarm (deploy/forkserver.py).
 
-Everything an agent, the world or the learner imports at start-up, and torch._dynamo, which the
-first torch.optim optimizer imports (1.8 s of CPU in the learner); importing here is all it does:
+Everything an agent, the world or the learner imports at start-up (a training's server imports
+torch._dynamo before this: deploy/forkserver.py's TRAINING_PRELOAD); importing here is all it does:
 no Zenoh session, no torch parallel region, no thread, so forking after it is safe.
 """
 import torch  # noqa: F401
-import torch._dynamo  # noqa: F401  (torch.optim's first Optimizer imports it)
 
 import agents.data  # noqa: F401
 import agents.node  # noqa: F401
