@@ -24,7 +24,7 @@ from learner.config import TrainConfig
 
 __version__ = "0.1.0"  # the fallback of --version without installed metadata; pyproject.toml's version
 # The errors a user can fix, as module:class. Named, not imported: importing their modules would load torch into
-# every `maic` process, the swarm's supervisor included (tests/test_architecture.py keeps it out); an error can only
+# every `maic` process, the swarm's supervisor included (tests/test_architecture.py and test_swarm.py keep it out); one can only
 # come from a module that was imported, so the classes of the loaded modules are all there is to catch.
 USER_ERRORS = ("agents.data:DataError", "agents.graph:GraphError", "learner.checkpoint:CheckpointError",
                "deploy.capacity:CapacityError", "bus.session:BusError", "learner.world_node:WorldError",

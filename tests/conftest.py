@@ -161,12 +161,20 @@ def undisturbed(data_env, tmp_path_factory):
 @pytest.fixture(scope="session")
 def checkpoint(tmp_path_factory, mnist_dir) -> Path:
     """A small checkpoint of the core trainer (3 agents): some perception and a policy that moves.
-    One per session: every test that needs a trained throwaway checkpoint shares it (read-only)."""
+    One per run: every test that needs a trained throwaway checkpoint shares it (read-only); under xdist
+    the first worker to need it trains it into the run's shared temporary folder, the others wait and read it."""
+    from filelock import FileLock
+
     from learner.config import TrainConfig
     from learner.train import train
 
-    out = tmp_path_factory.mktemp("ckpt")
-    cfg = TrainConfig(agents=3, graph="complete", train_subset=512, test_subset=100, epochs_walk=1, epochs_policy=1,
-                      rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=str(mnist_dir), download=False, threads=1,
-                      out=str(out), progress=False)
-    return train(cfg)
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    root = tmp_path_factory.getbasetemp().parent if worker else tmp_path_factory.getbasetemp()
+    out = root / "shared-checkpoint"
+    with FileLock(str(root / "shared-checkpoint.lock")):
+        if not (out / "last.pt").is_file():
+            cfg = TrainConfig(agents=3, graph="complete", train_subset=512, test_subset=100, epochs_walk=1, epochs_policy=1,
+                              rollouts=2, lr=3e-3, lr_policy=3e-3, reward="ce", data_dir=str(mnist_dir), download=False,
+                              threads=1, out=str(out), progress=False)
+            return train(cfg)
+    return out / "last.pt"

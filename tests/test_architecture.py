@@ -169,3 +169,24 @@ def test_tests_share_helpers_only_through_support():
     wrong |= {str(p.relative_to(ROOT)): sorted(imported_packages(p) & (test_names | {"support", "tests"}))
               for p in (ROOT / "benchmarks").glob("*.py")}
     assert {k: v for k, v in wrong.items() if v} == {}
+
+
+def test_the_supervisor_plans_a_swarm_without_torch():
+    """`maic swarm`'s supervisor plans (options, graph, plan file, a checkpoint's config) and starts processes:
+    none of it imports torch (2-3 s of CPU and ~280 MB per swarm). Its modules, and planning an evaluation of a
+    shipped model and a training, in a fresh interpreter; tests/test_swarm.py reads a live supervisor's maps."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, argparse\n"
+        "import deploy.cli, deploy.swarm, deploy.swarm_cli, deploy.run_folder, deploy.plan\n"
+        "from deploy.swarm_cli import plan_of\n"
+        "p = deploy.cli.build_parser()\n"
+        "plan_of(p.parse_args(['swarm', '--eval', 'mnist-f4t7', '--agents', '2']))\n"
+        "plan_of(p.parse_args(['swarm', '--train', '--agents', '3', '--graph', 'directed-ring']))\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"

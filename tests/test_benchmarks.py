@@ -144,3 +144,14 @@ def test_plain_reference_computes_maics_loss_and_gradients(stage, policy_trains,
     assert all(p.grad is None for p in ref.parameters() if not p.requires_grad)
     if stage == 2:  # the policy-gradient term moved something: the check above is not vacuous
         assert ref.policy[-1].weight.grad.abs().sum() > 0
+
+
+def test_time_to_accuracy_sums_training_seconds_and_takes_each_stages_accuracy(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from time_to_accuracy import curve
+
+    rows = [{"epoch": 1, "stage": 1, "train_seconds": 30.0, "test_greedy": 0.5, "test_uniform": 0.8},
+            {"epoch": 2, "stage": 2, "train_seconds": 90.0, "test_greedy": 0.97, "test_uniform": 0.7}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    minutes, accuracy = curve(tmp_path)
+    assert minutes == [0.5, 2.0] and accuracy == pytest.approx([80.0, 97.0])  # random walks in stage 1, then the policy
