@@ -257,7 +257,9 @@ def test_secure_swarm_eval_predicts_like_the_vectorized_evaluator(swarm, tmp_pat
 
     count, pred, port = 300, tmp_path / "pred.csv", free_port()
     s = swarm("--secure", "--eval", "mnist-f4t7", "--agents", "3", "--graph", "directed-ring", "--test-subset", str(count),
-              "--predictions", str(pred), "--watch", "--watch-port", str(port), "--trace-every", "1")
+              "--predictions", str(pred), "--watch", "--watch-port", str(port), "--trace-every", "1", "--episodes", "16")
+    # 19 traced batches: a traced episode needs every agent's every step, and traces are dropped under congestion
+    # (docs/WIRE.md), so a watcher starved of CPU (the suite on 2 cores) may complete none of a few batches
     seen: dict[str, int] = {}
     stop = threading.Event()
     poller = threading.Thread(target=poll_state, args=(port, stop, seen), daemon=True)
