@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from agents.idx import IDX_CLASSES, idx_files, read_idx
-from agents.sources import DATASETS, DEFAULT_DATA_DIR, FILE_SOURCES, data_dir  # noqa: F401 (data_dir: agents.data's API)
+from agents.sources import DATASETS, FILE_SOURCES, data_dir
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 

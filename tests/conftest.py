@@ -19,7 +19,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from agents.data import ImageSet, data_dir, load_dataset
+from agents.data import ImageSet, load_dataset
+from agents.sources import data_dir
 from support.swarm import Swarm, stop_all
 
 # One torch thread unless MAIC_TEST_THREADS says otherwise: the development machines have two
@@ -98,11 +99,9 @@ def _schedule_for_workers(items) -> None:
     Without xdist the marks do nothing and only the order changes (tests are independent of it)."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: file order within each tier
     for item in items:
-        names = set(getattr(item, "fixturenames", ()))
-        shared = [n for n in SHARED_ONCE if n in names]
-        info = getattr(item, "_fixtureinfo", None)
-        defs = info.name2fixturedefs if info is not None else {}
-        module_scoped = any(d and d[-1].scope == "module" for n, d in defs.items() if n in names)
+        shared = [n for n in SHARED_ONCE if n in getattr(item, "fixturenames", ())]
+        info = getattr(item, "_fixtureinfo", None)  # name2fixturedefs: the fixtures the test uses, and theirs
+        module_scoped = info is not None and any(d and d[-1].scope == "module" for d in info.name2fixturedefs.values())
         if shared or module_scoped:
             item.add_marker(pytest.mark.xdist_group(shared[0] if shared else item.module.__name__))
 

@@ -179,7 +179,7 @@ def test_the_supervisor_plans_a_swarm_without_torch():
     import sys
 
     code = (
-        "import sys, argparse\n"
+        "import sys\n"
         "import deploy.cli, deploy.swarm, deploy.swarm_cli, deploy.run_folder, deploy.plan\n"
         "from deploy.swarm_cli import plan_of\n"
         "p = deploy.cli.build_parser()\n"
