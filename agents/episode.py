@@ -18,6 +18,7 @@ from agents import step as agent_step
 from agents import world
 from agents.net import AgentNet
 from agents.draws import agent_draws
+from agents.perception import perceive_rows
 
 
 class Trajectory(NamedTuple):
@@ -68,7 +69,15 @@ def run_episodes(
     log_prob = torch.zeros(G)
     poses, taken = [pose], []
     waited = 0.0
-    percept = agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
+
+    def perceive(pose: torch.Tensor) -> torch.Tensor:
+        if R > 1:  # rollouts of one image revisit windows (all of them at step 0): each distinct one perceived once
+            # without the trainer's sharing of uniform windows across images: at an agent's B·R rows its
+            # bookkeeping costs more than the few merges save (measured in docs/SWARM.md)
+            return perceive_rows(net, images, image_index, pose, f, decide, uniform=False)
+        return agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
+
+    percept = perceive(pose)
     for t in range(T):
         if t > 0 and communicate:  # the in-neighbours' step t−1 messages, the only input still missing
             w0 = time.perf_counter()
@@ -95,6 +104,6 @@ def run_episodes(
         pose = world.move(pose, a, stride, H, W, f)
         poses.append(pose)
         # the next observation depends only on the pose: perceive it while the messages travel
-        percept = agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
+        percept = perceive(pose)
     actions = torch.stack(taken) if taken else torch.zeros(0, G, dtype=torch.long)
     return Trajectory(agent_step.predict(net, state), torch.stack(poses), actions, log_prob, waited)

@@ -39,9 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(7.5, 4.6), dpi=110)
+    lowest = 100.0
     for run in args.runs:
         x, y = curve(Path(run))
+        lowest = min([lowest, *y])
         ax.plot(x, y, marker="o", label=Path(run).name)
         for xi, yi in zip(x, y):
             print(f"{Path(run).name}: {xi:6.2f} min  {yi:6.2f}%")
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     ax.set_xlabel("minutes of training (test evaluations not counted)")
     ax.set_ylabel("test accuracy, %")
     ax.set_title("random walks in stage 1, the greedy policy in stage 2", fontsize=9)
-    ax.set_ylim(75, 100)
+    ax.set_ylim(max(0.0, min(75.0, lowest - 2)), 100)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

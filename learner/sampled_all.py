@@ -1,7 +1,7 @@
 """Stage 2 with --policy-trains all: sampled rollouts where every module trains, in one pass with
 autograd, its perception once per distinct (image, pose) of the whole batch with one batched
 backward (LazyPercepts). The policy's sampled moves make the episodes run step by step, so each step's windows are known
-only then. learner.rollout.perceive_rows perceives the distinct windows of one step (about 85% of
+only then. agents/perception.perceive_rows perceives the distinct windows of one step (about 85% of
 the rows at f=4, T=7, N_r=4 with an untrained policy), each step with its own autograd graph;
 across all steps only about 47% of the rows are distinct. LazyPercepts perceives a window the
 first time any step meets it, without autograd, into a table, and gives each step its rows

@@ -155,3 +155,16 @@ def test_time_to_accuracy_sums_training_seconds_and_takes_each_stages_accuracy(t
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     minutes, accuracy = curve(tmp_path)
     assert minutes == [0.5, 2.0] and accuracy == pytest.approx([80.0, 97.0])  # random walks in stage 1, then the policy
+
+
+def test_agent_loop_times_an_agent_with_and_without_shared_percepts(mnist_dir, monkeypatch):
+    monkeypatch.setenv("MAIC_DATA_DIR", str(mnist_dir))
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from agent_loop import main
+    from agents import episode
+
+    real = episode.perceive_rows
+    rows = main(["--batch-size", "4", "--rollouts", "3", "--batches", "12", "--policies", "sample,greedy"])
+    assert [r["policy"] for r in rows] == ["sample", "greedy"] and all(r["rows"] == 12 for r in rows)
+    assert all(t > 0 for r in rows for t in r["ms_per_batch"].values())
+    assert episode.perceive_rows is real  # the loop is left as it was

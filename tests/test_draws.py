@@ -55,3 +55,29 @@ def test_the_draws_follow_seed_slot_and_agent_and_nothing_else():
     assert agent_draws("greedy", 5, 9, 1, 6, 12, 4) is None and batch_draws("greedy", 5, 9, 3, 6, 4, 3, 4) is None
     whole = batch_draws("uniform", 5, 9, 3, 6, 4, 3, 4)
     assert whole.shape == (6, 4, 3, 3) and torch.equal(whole[..., 1].reshape(6, 12), a)
+
+
+def test_an_agent_perceives_each_distinct_window_of_a_step_once():
+    """agents/episode.py perceives through agents/perception.perceive_rows, as the trainer does: rollouts of
+    one image at the same pose (all of them at step 0) share one percept, and q is the rollout's."""
+    torch.manual_seed(0)
+    net = AgentNet(MODEL).eval()
+    ep = episodes("sample", slot=3)
+    B, R, N, _ = ep["poses0"].shape
+    ep["poses0"] = ep["poses0"][:, :1].expand(B, R, N, 2).contiguous()  # the rollouts of an image start alike
+    T = ep["horizon"]
+    perceived = []
+    hook = net.features.register_forward_hook(lambda m, args, out: perceived.append(out.shape[0]))
+    try:
+        got = run_episodes(net, ep, 1, torch.ones(1, 0), 0, lambda t, m: None, lambda t: None, True)
+    finally:
+        hook.remove()
+    image = torch.arange(B).repeat_interleave(R)
+    distinct = [len(torch.unique(torch.stack([image, got.poses[t, :, 0], got.poses[t, :, 1]], dim=1), dim=0)) for t in range(T)]
+    assert perceived == distinct and distinct[0] == B and sum(distinct) < T * B * R  # random images: no blank windows
+    with torch.no_grad():
+        draws = batch_draws("sample", ep["seed"], ep["slot"], N, T - 1, B, R, MODEL.actions)
+        want = rollout(net, ep["images"], ep["poses0"], torch.zeros(N, N), WorldConfig(window=4, horizon=T), "sample",
+                       noise=draws, communicate=False)
+    assert torch.equal(got.actions, want.actions[:, :, :, 1].reshape(T - 1, B * R))
+    torch.testing.assert_close(got.q, want.q[:, :, 1].reshape(B * R, -1), rtol=0, atol=1e-6)

@@ -193,7 +193,7 @@ def _bordered_images(B, C, g):
 def test_perceive_rows_shares_uniform_windows_across_images_exactly(decide):
     """perceive_rows computes one percept per distinct (content, pose): the same values and gradients
     as perceiving every row by itself, with blank windows of different images merged."""
-    from learner.rollout import perceive_rows, uniform_windows
+    from agents.perception import perceive_rows, uniform_windows
 
     torch.manual_seed(0)
     net = AgentNet(MODEL)
@@ -233,7 +233,7 @@ def test_perceive_rows_shares_uniform_windows_across_images_exactly(decide):
 
 
 def test_uniform_windows_merges_nothing_in_random_images():
-    from learner.rollout import uniform_windows
+    from agents.perception import uniform_windows
 
     g = torch.Generator().manual_seed(1)
     obs = torch.rand(50, 2, 4, 4, generator=g)
@@ -245,7 +245,7 @@ def test_uniform_windows_merges_nothing_in_random_images():
 
 
 def test_gather_rows_equals_index_select_in_value_and_gradient():
-    from learner.rollout import gather_rows
+    from agents.perception import gather_rows
 
     g = torch.Generator().manual_seed(2)
     src = torch.randn(7, 3, generator=g, requires_grad=True)

@@ -1,0 +1,97 @@
+"""Perception once per distinct window: a percept depends only on the window's pixels and the pose.
+
+Every driver that perceives many rows at once calls perceive_rows: the trainer over all T steps of
+a random walk or replay, the evaluator and the sampled path step by step, and an agent process on
+its B·R rows of each step (agents/episode.py). Rows that share (image, pose), and uniform windows
+(MNIST's blank border) that share content and pose across images, are perceived once and gathered
+back; tests/test_step.py checks the values and gradients against perceiving every row.
+"""
+from __future__ import annotations
+
+import torch
+
+from agents import step as agent_step
+from agents import world
+from agents.net import AgentNet
+
+
+def perceive_rows(
+    net: AgentNet, images: torch.Tensor, image_index: torch.Tensor, poses: torch.Tensor, window: int, decide: bool,
+    trains: bool | None = None, uniform: bool = True,
+) -> torch.Tensor:
+    """agents/step.perceive for every row, computed once per distinct (window content, pose).
+
+    A percept depends only on the window's pixels and the pose, so rows that share both share it.
+    Rollouts of one image revisit the same windows (all start at the same poses, and random walks
+    cross): at f=4, T=7, N_r=4 only 47% of the rows are distinct (image, pose) pairs, at N_r=30
+    only 14%. Uniform windows (every pixel equal: MNIST's blank border) look alike across images
+    too: they are 37% of those distinct pairs on MNIST at f=4, T=7, N_r=4 (`uniform_windows`).
+    The feature CNN and the gate projection run on the distinct rows and are gathered back.
+    """
+    _, _, H, W = images.shape
+    key = (image_index * H + poses[:, 0]) * W + poses[:, 1]
+    distinct, inverse = torch.unique(key, return_inverse=True)
+    if len(distinct) == len(key):  # no two rows share (image, pose): the rows as they are, no gather
+        d_pose, obs, inverse = poses, world.observe(images, image_index, poses, window), None
+    else:
+        d_image, d_flat = distinct // (H * W), distinct % (H * W)
+        d_pose = torch.stack([d_flat // W, d_flat % W], dim=1)
+        obs = world.observe(images, d_image, d_pose, window)
+    alike = uniform_windows(obs, d_pose) if uniform else None
+    if alike is not None:  # one row per distinct (uniform content, pose); `rep` is its first row
+        groups, regroup = alike
+        rep = torch.zeros(groups, dtype=torch.long, device=obs.device).scatter_reduce(
+            0, regroup, torch.arange(len(regroup), device=obs.device), "amin", include_self=False)
+        obs, d_pose, inverse = obs[rep], d_pose[rep], regroup if inverse is None else regroup[inverse]
+    percept = agent_step.perceive(net, obs, world.normalise_pose(d_pose, H, W, window), decide, trains)
+    return percept if inverse is None else gather_rows(percept, inverse)
+
+
+class _GatherRows(torch.autograd.Function):
+    """src.index_select(0, index) whose backward is one index_add_: index_select's own backward
+    expands the index to the gradient's shape and scatters (1.3 ms against 0.4 ms for 1,792 × 256)."""
+
+    @staticmethod
+    def forward(ctx, src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(index)
+        ctx.rows = src.shape[0]
+        return src.index_select(0, index)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (index,) = ctx.saved_tensors
+        return grad.new_zeros((ctx.rows, *grad.shape[1:])).index_add_(0, index, grad), None
+
+
+def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Rows `index` of `src`, differentiable in src (see _GatherRows)."""
+    if torch.is_grad_enabled() and src.requires_grad:
+        return _GatherRows.apply(src, index)
+    return src.index_select(0, index)
+
+
+def uniform_windows(obs: torch.Tensor, pose: torch.Tensor) -> tuple[int, torch.Tensor] | None:
+    """Rows of `obs` (rows, C, f, f) grouped so that uniform windows (each channel one value) with
+    the same values and pose share a group and every other row is its own: (groups, group of each
+    row), or None when no two rows merge. Rows with equal windows and poses have equal percepts."""
+    rows, channels = obs.shape[:2]
+    flat = obs.reshape(rows, channels, -1)
+    uniform = (flat == flat[:, :, :1]).all(dim=2).all(dim=1)
+    u_rows = uniform.nonzero().squeeze(1)
+    if len(u_rows) < 2:
+        return None
+    if channels == 1 and flat.dtype == torch.float32 and int(pose.max()) < 1 << 16:
+        # one int64 key per row, (the value's bits, y, x): a 1-D unique is ~15x cheaper than unique(dim=0);
+        # equal bits are equal values, and the rare equal values with other bits (±0) merely stay apart
+        bits = flat[u_rows, 0, 0].view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+        yx = pose[u_rows]
+        kinds, u_group = torch.unique((bits << 32) | (yx[:, 0] << 16) | yx[:, 1], return_inverse=True)
+    else:
+        signature = torch.cat([flat[u_rows, :, 0], pose[u_rows].to(flat.dtype)], dim=1)  # exact: poses < 2^24
+        kinds, u_group = torch.unique(signature, dim=0, return_inverse=True)
+    if len(kinds) == len(u_rows):
+        return None
+    group = torch.arange(rows, device=obs.device)
+    group[u_rows] = rows + u_group
+    ids, regroup = torch.unique(group, return_inverse=True)
+    return len(ids), regroup
