@@ -6,8 +6,10 @@ import asyncio
 import base64
 import itertools
 import json
+import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -30,12 +32,13 @@ class Browser:
     async def __aenter__(self) -> "Browser":
         import aiohttp
 
-        self._profile = tempfile.TemporaryDirectory(prefix="maic-chromium-")
+        self._profile = tempfile.mkdtemp(prefix="maic-chromium-")
+        self._stderr = open(f"{self._profile}/stderr", "w")
         self.proc = subprocess.Popen(
             [find(), "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-extensions",
-             "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0", f"--user-data-dir={self._profile.name}",
+             "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0", f"--user-data-dir={self._profile}",
              f"--window-size={self.size[0]},{self.size[1]}", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=open(f"{self._profile.name}/stderr", "w"))
+            stdout=subprocess.DEVNULL, stderr=self._stderr, start_new_session=True)
         port = await asyncio.get_running_loop().run_in_executor(None, self._port)
         self.http = aiohttp.ClientSession()
         async with self.http.get(f"http://127.0.0.1:{port}/json/list") as r:
@@ -48,7 +51,7 @@ class Browser:
     def _port(self) -> int:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and self.proc.poll() is None:  # stderr goes to a file: a pipe could fill
-            with open(f"{self._profile.name}/stderr") as fh:
+            with open(f"{self._profile}/stderr") as fh:
                 m = re.search(r"DevTools listening on ws://[^:]+:(\d+)/", fh.read())
             if m:
                 return int(m.group(1))
@@ -95,4 +98,22 @@ class Browser:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-            self._profile.cleanup()
+            self._remove_profile()
+
+    def _remove_profile(self) -> None:
+        """Chromium's helpers (renderer, crashpad) can outlive the browser process and still write into
+        the profile: end its whole process group first, then remove the folder, retrying while they go."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self._stderr.close()
+        for _ in range(50):
+            try:
+                shutil.rmtree(self._profile)
+                return
+            except FileNotFoundError:
+                return
+            except OSError:
+                time.sleep(0.1)
+        shutil.rmtree(self._profile, ignore_errors=True)
