@@ -81,7 +81,8 @@ def uniform_windows(obs: torch.Tensor, pose: torch.Tensor) -> tuple[int, torch.T
     if len(u_rows) < 2:
         return None
     if channels == 1 and flat.dtype == torch.float32 and int(pose.max()) < 1 << 16:
-        # one int64 key per row, (the value's bits, y, x): a 1-D unique is ~15x cheaper than unique(dim=0);
+        # one int64 key per row, (the value's bits, y, x): a 1-D unique, 5x cheaper than unique(dim=0) at 400 rows
+        # (61 against 312 µs, one thread), alike at 40;
         # equal bits are equal values, and the rare equal values with other bits (±0) merely stay apart
         bits = flat[u_rows, 0, 0].view(torch.int32).to(torch.int64) & 0xFFFFFFFF
         yx = pose[u_rows]
