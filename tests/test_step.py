@@ -185,21 +185,25 @@ def _bordered_images(B, C, g):
     images[:, :, 3:9, 2:8] = torch.rand(B, C, 6, 6, generator=g)
     images[0, :, 0:4, 6:10] = 0.5  # uniform, but only in image 0
     images[1:, :, 8:12, 0:4] = 0.5
-    images[:, 1, 8:12, 6:10] = 0.25  # uniform per channel, the channels differ
+    images[:, -1, 8:12, 6:10] = 0.25  # uniform per channel (with two, the channels differ)
     return images
 
 
+@pytest.mark.parametrize("channels", [1, 2])  # one channel: uniform_windows' one-key path (MNIST's)
 @pytest.mark.parametrize("decide", [False, True])
-def test_perceive_rows_shares_uniform_windows_across_images_exactly(decide):
+def test_perceive_rows_shares_uniform_windows_across_images_exactly(decide, channels):
     """perceive_rows computes one percept per distinct (content, pose): the same values and gradients
     as perceiving every row by itself, with blank windows of different images merged."""
+    from dataclasses import replace
+
     from agents.perception import perceive_rows, uniform_windows
 
     torch.manual_seed(0)
-    net = AgentNet(MODEL)
+    model = replace(MODEL, channels=channels)
+    net = AgentNet(model)
     g = torch.Generator().manual_seed(5)
     B, rows = 4, 300
-    images = _bordered_images(B, MODEL.channels, g)
+    images = _bordered_images(B, channels, g)
     index = torch.randint(0, B, (rows,), generator=g)
     poses = world.initial_poses("random", rows, 1, H, W, MODEL.window, g).view(rows, 2)
     obs = world.observe(images, index, poses, MODEL.window)
@@ -207,7 +211,7 @@ def test_perceive_rows_shares_uniform_windows_across_images_exactly(decide):
     # rows merge exactly when their windows are uniform, equal and at the same pose
     same = regroup[:, None] == regroup[None, :]
     flat = obs.reshape(rows, -1)
-    uniform = (obs.reshape(rows, MODEL.channels, -1) == obs.reshape(rows, MODEL.channels, -1)[:, :, :1]).all(2).all(1)
+    uniform = (obs.reshape(rows, channels, -1) == obs.reshape(rows, channels, -1)[:, :, :1]).all(2).all(1)
     alike = (flat[:, None] == flat[None, :]).all(2) & (poses[:, None] == poses[None, :]).all(2) & uniform[:, None]
     assert torch.equal(same, alike | torch.eye(rows, dtype=torch.bool))
     assert groups == len(torch.unique(regroup)) and groups < rows
