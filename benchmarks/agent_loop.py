@@ -26,6 +26,7 @@ from learner.models import resolve_model
 
 
 def every_row(net, images, image_index, pose, f, decide, uniform=True):
+    """perceive_rows' signature, perceiving every row: the agent's loop before it shared percepts."""
     _, _, H, W = images.shape
     return agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
 
@@ -62,8 +63,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         times: dict[str, list[float]] = {"as is": [], "every row": []}
         for k in range(args.batches):
             order = (("as is", real), ("every row", every_row))
+            ep = batch(policy, k % 20)  # both ways run the same batch
             for name, fn in order if k % 2 else order[::-1]:
-                ep = batch(policy, k % 20)
                 episode.perceive_rows = fn  # R = 1 calls agent_step.perceive either way
                 try:
                     t0 = time.thread_time()
