@@ -18,7 +18,7 @@ from agents import step as agent_step
 from agents import world
 from agents.net import AgentNet
 from agents.draws import agent_draws
-from agents.perception import perceive_rows
+from agents.perception import perceive_each, perceive_rows
 
 
 class Trajectory(NamedTuple):
@@ -75,7 +75,7 @@ def run_episodes(
             # without the trainer's sharing of uniform windows across images: at an agent's B·R rows its
             # bookkeeping costs more than the few merges save (measured in docs/SWARM.md)
             return perceive_rows(net, images, image_index, pose, f, decide, uniform=False)
-        return agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
+        return perceive_each(net, images, image_index, pose, f, decide)
 
     percept = perceive(pose)
     for t in range(T):

@@ -47,6 +47,18 @@ def perceive_rows(
     return percept if inverse is None else gather_rows(percept, inverse)
 
 
+
+def perceive_each(
+    net: AgentNet, images: torch.Tensor, image_index: torch.Tensor, poses: torch.Tensor, window: int, decide: bool,
+    trains: bool | None = None,
+) -> torch.Tensor:
+    """agents/step.perceive on every row as it is: for rows that cannot repeat (one rollout per image), where
+    finding the distinct ones costs more than it saves."""
+    _, _, H, W = images.shape
+    obs = world.observe(images, image_index, poses, window)
+    return agent_step.perceive(net, obs, world.normalise_pose(poses, H, W, window), decide, trains)
+
+
 class _GatherRows(torch.autograd.Function):
     """src.index_select(0, index) whose backward is one index_add_: index_select's own backward
     expands the index to the gradient's shape and scatters (1.3 ms against 0.4 ms for 1,792 × 256)."""

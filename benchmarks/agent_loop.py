@@ -17,8 +17,8 @@ import time
 import torch
 
 from agents import episode, world
-from agents import step as agent_step
 from agents.data import load_dataset
+from agents.perception import perceive_each
 from agents.sources import data_dir
 from learner.checkpoint import load_model
 from learner.config import TrainConfig
@@ -27,8 +27,7 @@ from learner.models import resolve_model
 
 def every_row(net, images, image_index, pose, f, decide, uniform=True):
     """perceive_rows' signature, perceiving every row: the agent's loop before it shared percepts."""
-    _, _, H, W = images.shape
-    return agent_step.perceive(net, world.observe(images, image_index, pose, f), world.normalise_pose(pose, H, W, f), decide)
+    return perceive_each(net, images, image_index, pose, f, decide)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
