@@ -21,6 +21,15 @@ def epoch_seed(seed: int, epoch: int) -> int:
     return seed * EPOCH_PRIME + epoch
 
 
+SHIFT_OFFSET = 2**40  # keeps an epoch's --augment-shift draws apart from its pose draws (same epoch, same seed)
+
+
+def shift_seed(seed: int, epoch: int) -> int:
+    """Epoch `epoch`'s image shifts (--augment-shift): a generator of their own, so that turning the
+    augmentation on changes no other draw of the run."""
+    return epoch_seed(seed, epoch) + SHIFT_OFFSET
+
+
 def agent_seed(seed: int, slot: int, agent: int) -> int:
     """Agent `agent`'s action draws in the episode batch at `slot` of a swarm run seeded `seed` (agents/episode.py).
 

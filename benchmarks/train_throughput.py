@@ -36,7 +36,8 @@ from deploy.flags import add_config_flags, config_from_args
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import rollout
 from learner.config import TrainConfig
-from learner.distributed import SINGLE, Group, from_environment, launch
+from learner.distributed import SINGLE, Group, from_environment
+from learner.launch import launch
 from learner.train import make_optimizer, prepare
 from agents.data import ImageSet, load_configured
 

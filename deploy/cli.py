@@ -28,7 +28,7 @@ __version__ = "0.1.0"  # the fallback of --version without installed metadata; p
 # come from a module that was imported, so the classes of the loaded modules are all there is to catch.
 USER_ERRORS = ("agents.data:DataError", "agents.graph:GraphError", "learner.checkpoint:CheckpointError",
                "deploy.capacity:CapacityError", "bus.session:BusError", "learner.world_node:WorldError",
-               "learner.tensorboard:TensorBoardMissing", "deploy.keys:KeysMissing")
+               "learner.tensorboard:TensorBoardMissing", "deploy.keys:KeysMissing", "learner.launch:ProcessFailed")
 BUILTIN_USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError)
 HINTS = {  # the fix, where the exception's own message names only the cause
     "learner.world_node:WorldError": "check that every process runs with the same --run and --hub, or raise --join-timeout",
@@ -78,16 +78,17 @@ def train_process(config: dict, resume: bool) -> Path | None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from learner.distributed import launch, under_launcher
+    # torch-free (learner/launch.py): with --nproc this process only starts the P that train
     from learner import checkpoint
-    from learner.train import describe, resumed
+    from learner.config import describe, resumed
+    from learner.launch import launch, under_launcher
 
     cfg = config_from_args(args).validate()
     launched = under_launcher()  # torchrun started this process as one of several
     spawn = cfg.nproc > 1 and not launched
     shown, note, last = cfg, "", Path(cfg.out) / "last.pt"
     if args.resume and last.is_file():  # the run it continues, not the flags' defaults
-        state = checkpoint.load(last)
+        state = checkpoint.read_plain(last)
         shown, note = resumed(cfg, state), f", resuming after epoch {state['epoch']}"
     if not launched or os.environ.get("RANK", "0") == "0":
         print(f"maic train: {describe(shown)}{f', {cfg.nproc} processes' if spawn else ''}{note} -> {cfg.out}", file=sys.stderr)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from agents.config import DictConfig, ModelConfig, WorldConfig
 from agents.graph import Graph, load_graph
@@ -54,6 +55,7 @@ class TrainConfig(DictConfig):
     policy_trains: str = field(default="decision", metadata={"help": "what stage 2 trains: decision (the decision LSTM and the policy, the paper's) or all (every module, on the policy's own trajectories)", "group": "training", "choices": POLICY_TRAINS})
     reward: str = field(default="l2", metadata={"help": "reward: l2 (the paper's), l2-softmax or ce", "group": "training", "choices": REWARDS})
     baseline: bool = field(default=False, metadata={"help": "subtract the per-image mean reward over rollouts", "group": "training"})
+    augment_shift: int = field(default=0, metadata={"help": "train on images shifted by up to K pixels each way, drawn per image and epoch (0 = none; tests are never shifted)", "group": "training", "min": 0})
     seed: int = field(default=0, metadata={"help": "seed of every random choice", "group": "training", "min": 0})
     # data and bookkeeping
     dataset: str = field(default="mnist", metadata={"help": "mnist, fashion-mnist, kmnist, cifar10, imagefolder:PATH or npz:PATH (your own images, docs/ENV.md)", "group": "data"})
@@ -144,3 +146,23 @@ def check_device(device: str) -> None:
                           f"cuda:{torch.cuda.device_count() - 1}")
     if dev.type == "mps" and not torch.backends.mps.is_available():
         raise ConfigError(f"--device {device}: no MPS device is available here; use --device cpu")
+
+
+def resumed(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
+    """The config a --resume of checkpoint `state` trains with: the run's identity comes from the
+    checkpoint; only the epoch counts may grow, and the bookkeeping (output, threads, ...) is `cfg`'s."""
+    saved = TrainConfig.from_dict(state["config"])
+    saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
+    saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
+    saved.tensorboard, saved.nproc, saved.gradient_sum, saved.compile = cfg.tensorboard, cfg.nproc, cfg.gradient_sum, cfg.compile
+    return saved
+
+
+def span(low: int, high: int) -> str:
+    """"4..10" for a range trained with --horizon-min / --agents-min, "4" for a fixed value (low 0 or high)."""
+    return f"{low}..{high}" if low and low < high else f"{high}"
+
+
+def describe(cfg: TrainConfig) -> str:
+    return (f"N={span(cfg.agents_min, cfg.agents)} f={cfg.window} T={span(cfg.horizon_min, cfg.horizon)} N_r={cfg.rollouts} graph={cfg.graph} "
+            f"layout={cfg.layout} reward={cfg.reward}")

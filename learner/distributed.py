@@ -10,7 +10,7 @@ is the whole batch's gradient, so every process applies the same Adam step
 and the weights stay identical everywhere (up to float rounding: the sum is taken in another
 order). Only rank 0 evaluates, writes metrics, checkpoints and figures.
 
-Launch: `maic train --nproc P` spawns the P processes itself (gloo on the CPU, nccl on CUDA, a
+Launch: `maic train --nproc P` spawns the P processes itself (learner/launch.py; gloo on the CPU, nccl on CUDA, a
 free loopback port); under `torchrun --nproc-per-node P -m deploy.cli train ...` (or several
 hosts) the process group comes from torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR, ...).
 """
@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Any, Callable
 
 import torch
 import torch.distributed as dist
 
 from learner.config import GRADIENT_SUMS
 from learner.host_sum import HostSum
+from learner.launch import under_launcher
 
 
 @dataclass(frozen=True)
@@ -82,11 +82,6 @@ def backend(device: str) -> str:
     return "nccl" if device.startswith("cuda") else "gloo"
 
 
-def under_launcher() -> bool:
-    """True in a process that torchrun (or `launch`) started as one of several."""
-    return int(os.environ.get("WORLD_SIZE", "1")) > 1
-
-
 def from_environment(device: str, gradient_sum: str = "auto") -> Group | None:
     """The group torchrun (or `launch`) described in the environment, joined; None when there is none.
 
@@ -114,26 +109,3 @@ def device_of(group: Group, device: str) -> str:
     if device == "cuda" and group.size > 1:
         return f"cuda:{int(os.environ.get('LOCAL_RANK', group.rank)) % max(torch.cuda.device_count(), 1)}"
     return device
-
-
-def _worker(rank: int, size: int, port: int, fn: Callable[..., Any], args: tuple) -> None:
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(size), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
-    try:
-        fn(*args)
-    finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
-
-
-def launch(nproc: int, fn: Callable[..., Any], *args: Any) -> None:
-    """Run fn(*args) in `nproc` spawned processes that form one group (a loopback rendezvous).
-
-    fn must be importable (a module-level function); an exception in any process is raised here.
-    """
-    import torch.multiprocessing as mp
-
-    from bus.session import free_port
-
-    port = free_port()
-    mp.start_processes(_worker, args=(nproc, port, fn, args), nprocs=nproc, start_method="spawn", join=True)

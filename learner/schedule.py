@@ -15,7 +15,8 @@ from typing import Iterator
 import torch
 
 from agents import world
-from agents.seeds import epoch_seed, order_seed
+from agents.seeds import epoch_seed, order_seed, shift_seed
+from learner.augment import draw_shifts
 from learner.config import TrainConfig
 
 
@@ -70,6 +71,7 @@ class Batch:
     image_ids: torch.Tensor  # (B,) indices into the training set
     poses0: torch.Tensor  # (B, R, N, 2) long, on the CPU
     horizon: int  # T of this batch (drawn per batch with --horizon-min)
+    shifts: torch.Tensor | None = None  # (B, 2) long: each image's (dy, dx) with --augment-shift, else None
 
     @property
     def rollouts(self) -> int:
@@ -84,16 +86,19 @@ def epoch_batches(cfg: TrainConfig, epoch: int, count: int, height: int, width: 
     """Epoch `epoch`'s batches over a training set of `count` images of height × width.
 
     Per batch the CPU generator draws, in this order, T (--horizon-min), N (--agents-min) and the
-    initial poses of B·R episodes; with fixed T and N only the poses touch it.
+    initial poses of B·R episodes; with fixed T and N only the poses touch it. --augment-shift draws
+    the images' shifts from a generator of its own, so it changes none of those draws.
     """
     stage = stage_of(cfg, epoch)
     policy = policy_of(stage)
     rollouts = cfg.rollouts_in(stage)
     gen = epoch_generator(cfg, epoch)
     order = epoch_order(cfg, epoch, count)
+    shift_gen = torch.Generator().manual_seed(shift_seed(cfg.seed, epoch)) if cfg.augment_shift else None
     for first in range(0, count, cfg.batch_size):
         idx = order[first : first + cfg.batch_size]
         B = len(idx)
         T, N = draw(cfg.horizon_min, cfg.horizon, gen), draw(cfg.agents_min, cfg.agents, gen)
         p0 = world.initial_poses(cfg.layout, B * rollouts, N, height, width, cfg.window, gen)
-        yield Batch(epoch, stage, policy, idx, p0.view(B, rollouts, N, 2), T)
+        shifts = draw_shifts(B, cfg.augment_shift, shift_gen) if shift_gen is not None else None
+        yield Batch(epoch, stage, policy, idx, p0.view(B, rollouts, N, 2), T, shifts)

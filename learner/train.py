@@ -21,7 +21,8 @@ from agents.draws import batch_draws
 from agents.graph import BUILTINS, Graph, is_builtin
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
-from learner.config import TrainConfig
+from learner.augment import batch_images
+from learner.config import TrainConfig, describe, resumed
 from learner.distributed import SINGLE, Group, from_environment
 from learner.evaluate import EVAL_POLICIES, evaluate
 from learner.loss import accuracy, generalized_pg_loss, reward
@@ -122,7 +123,8 @@ def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool
         noise = draws[:, mine] if batch.policy == "sample" else None
         opt.zero_grad(set_to_none=True)
         if n:
-            imgs, labs = images[idx].to(cfg.device), labels[idx].to(cfg.device)
+            shifts = batch.shifts[mine] if batch.shifts is not None else None
+            imgs, labs = batch_images(images, idx, shifts).to(cfg.device), labels[idx].to(cfg.device)
             # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
             out = rollout(net, imgs, batch.poses0[mine].to(cfg.device), run.mix_for(N),
                           wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), batch.policy,
@@ -169,16 +171,6 @@ def evaluate_all(run: Run, policies: tuple[str, ...] = EVAL_POLICIES) -> dict[st
                       policy, cfg.eval_batch, seed=cfg.seed, communicate=cfg.communicate)
         out[f"test_{policy}"] = ev.accuracy
     return out
-
-
-def resumed(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
-    """The config a --resume of checkpoint `state` trains with: the run's identity comes from the
-    checkpoint; only the epoch counts may grow, and the bookkeeping (output, threads, ...) is `cfg`'s."""
-    saved = TrainConfig.from_dict(state["config"])
-    saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
-    saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
-    saved.tensorboard, saved.nproc, saved.gradient_sum, saved.compile = cfg.tensorboard, cfg.nproc, cfg.gradient_sum, cfg.compile
-    return saved
 
 
 def train(
@@ -243,13 +235,3 @@ def train(
     tb.close()
     group.barrier()  # the others wait for rank 0's last evaluation and checkpoint
     return path
-
-
-def span(low: int, high: int) -> str:
-    """"4..10" for a range trained with --horizon-min / --agents-min, "4" for a fixed value (low 0 or high)."""
-    return f"{low}..{high}" if low and low < high else f"{high}"
-
-
-def describe(cfg: TrainConfig) -> str:
-    return (f"N={span(cfg.agents_min, cfg.agents)} f={cfg.window} T={span(cfg.horizon_min, cfg.horizon)} N_r={cfg.rollouts} graph={cfg.graph} "
-            f"layout={cfg.layout} reward={cfg.reward}")

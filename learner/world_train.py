@@ -34,6 +34,7 @@ import torch
 
 from agents.data import ImageSet
 from bus import keys
+from learner.augment import batch_images
 from learner.config import TrainConfig
 from learner.journal import BATCH_IDS, Journal
 from learner.schedule import Batch, batches_per_epoch, epoch_batches, stage_of
@@ -108,7 +109,7 @@ class Trainer:
     def _run_slot(self, slot: int) -> None:
         batch = self.batch_of(slot)
         idx = batch.image_ids
-        spec = BatchSpec(idx, self.train_set.images[idx], self.train_set.labels[idx], batch.poses0, batch.policy, "train",
+        spec = BatchSpec(idx, batch_images(self.train_set.images, idx, batch.shifts), self.train_set.labels[idx], batch.poses0, batch.policy, "train",
                          batch.epoch, batch.stage, slot=slot, epoch_end=slot % self.per == self.per - 1)
         if slot in self.journal.state.slots:
             self.node.stats.reruns += 1

@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -21,9 +23,22 @@ ARGS = ["--train-subset", "129", "--test-subset", "200", "--batch-size", "64", "
 
 
 def maic_train(out, *extra, data):
+    """The command run to its end; while it runs, the parent's memory map is read every 0.1 s: a parent of
+    --nproc only starts and waits (learner/launch.py), so it must never map torch's library."""
     cmd = [sys.executable, "-m", "deploy.cli", "train", *ARGS, "--data-dir", str(data), "--out", str(out), *extra]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
+        reads, torch_mapped = 0, False
+        while proc.poll() is None:
+            try:
+                maps = Path(f"/proc/{proc.pid}/maps").read_text()
+            except OSError:  # it exited between poll and read
+                break
+            reads, torch_mapped = reads + 1, torch_mapped or "libtorch" in maps
+            time.sleep(0.1)
+        stdout, stderr = proc.communicate(timeout=300)
+    done = subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
     assert done.returncode == 0, done.stderr[-3000:]
+    assert reads > 10 and not torch_mapped, (reads, torch_mapped)
     return done
 
 

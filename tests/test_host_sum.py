@@ -1,6 +1,6 @@
 """The gradient sum through shared memory (learner/host_sum.py) against gloo's all-reduce.
 
-Two real processes (learner/distributed.launch, gloo) sum vectors and gradients both ways and write
+Two real processes (learner/launch.launch, gloo) sum vectors and gradients both ways and write
 what they got, first sharing one /dev/shm, then each with its own (as on two hosts): both cases in
 one launch (a launch costs two process start-ups); the checks run here.
 """
@@ -10,7 +10,8 @@ import pytest
 import torch
 
 import learner.host_sum as host_sum
-from learner.distributed import Group, from_environment, launch
+from learner.distributed import Group, from_environment
+from learner.launch import launch
 
 
 def _params(rank: int) -> list[torch.nn.Parameter]:

@@ -70,7 +70,7 @@ def test_installed_share_folder(tmp_path, monkeypatch):
 
 # (name, (N, f, T), the bound on the fixture's first 2,000 test images): the model card's figures
 # (models/README.md) are on all 10,000, which are a little easier or harder, so the bounds are lower
-SHIPPED = [("mnist-f4t7", (2, 4, 7), 0.93), ("mnist-f8t9n3", (3, 8, 9), 0.975)]
+SHIPPED = [("mnist-f4t7", (2, 4, 7), 0.93), ("mnist-f8t9n3", (3, 8, 9), 0.985)]
 
 
 @pytest.mark.parametrize("name,task,bound", SHIPPED)

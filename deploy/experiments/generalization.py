@@ -14,8 +14,9 @@ from agents.config import WorldConfig
 from deploy.experiments import common, cost, figures
 from deploy.experiments.runner import Cell, Context, Report
 from deploy.experiments.table import Table
+from learner.config import span
 from learner.evaluate import evaluate
-from learner.train import Run, span
+from learner.train import Run
 
 TITLE = "generalization: trained with T1 run with T2 > T1; trained with 3 agents run with 2 and 4"
 PAPER_ROLLOUTS = 30
