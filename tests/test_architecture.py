@@ -173,14 +173,16 @@ def test_tests_share_helpers_only_through_support():
 
 def test_the_supervisor_plans_a_swarm_without_torch():
     """`maic swarm`'s supervisor plans (options, graph, plan file, a checkpoint's config) and starts processes:
-    none of it imports torch (2-3 s of CPU and ~280 MB per swarm). Its modules, and planning an evaluation of a
-    shipped model and a training, in a fresh interpreter; tests/test_swarm.py reads a live supervisor's maps."""
+    none of it imports torch (2-3 s of CPU and ~280 MB per swarm); nor do `maic watch` and `maic train --nproc`'s
+    parent. Their modules, and planning an evaluation of a shipped model and a training, in a fresh interpreter;
+    tests/test_swarm.py, tests/test_watch.py and tests/test_distributed.py read the live processes' maps."""
     import subprocess
     import sys
 
     code = (
         "import sys\n"
-        "import deploy.cli, deploy.swarm, deploy.swarm_cli, deploy.run_folder, deploy.plan\n"
+        "import deploy.cli, deploy.swarm, deploy.swarm_cli, deploy.run_folder, deploy.plan, learner.launch\n"
+        "import deploy.watch.cli, deploy.watch.observer, deploy.watch.server, deploy.watch.state\n"
         "from deploy.swarm_cli import plan_of\n"
         "p = deploy.cli.build_parser()\n"
         "plan_of(p.parse_args(['swarm', '--eval', 'mnist-f4t7', '--agents', '2']))\n"

@@ -147,6 +147,8 @@ def test_the_page_draws_what_the_agents_publish_and_survives_a_restart(swarm, tm
                 return {"png": png, "second": second}
 
         out = asyncio.run(run())
+        maps = Path(f"/proc/{watch.pid}/maps").read_text()  # a watcher decodes to NumPy: torch is never loaded
+        assert "libtorch" not in maps and "libc10" not in maps
     finally:
         close_session(traces.session)
         watch.terminate()

@@ -16,11 +16,17 @@ from collections import deque
 from typing import Any, Callable
 
 import numpy as np
-import torch
 
 SERIES = 2000  # points kept per time series
 ROUNDS = 400  # consensus rounds kept per agent and batch (the first ones; later ones are at the tolerance)
 BATCHES = 16  # batches whose traces are kept while they run
+
+
+def softmax(scores) -> np.ndarray:
+    """The class probabilities of each row of `scores` (float32, as torch.softmax gives them)."""
+    x = np.asarray(scores, dtype=np.float32)
+    e = np.exp(x - x.max(axis=-1, keepdims=True)) if x.size else x
+    return e / e.sum(axis=-1, keepdims=True) if x.size else x
 
 
 def digest(kind: str, msg: dict) -> dict[str, Any]:
@@ -30,13 +36,13 @@ def digest(kind: str, msg: dict) -> dict[str, Any]:
         out = {"agent": i, "batch": msg["batch"], "step": msg["step"], "horizon": msg["horizon"], "window": msg["window"],
                "rows": msg["rows"].tolist(), "image": msg["image"].tolist(), "image_ids": msg["image_ids"].tolist(),
                "pose": msg["pose"].tolist(), "action": msg["action"].tolist(),
-               "scores": torch.softmax(msg["scores"].float(), -1).tolist(), "ins": msg["ins"].tolist()}
-        px = msg["pixels"]
+               "scores": softmax(msg["scores"]).tolist(), "ins": msg["ins"].tolist()}
+        px = np.asarray(msg["pixels"])
         if px.shape[0]:
-            out["pixels"] = {"shape": list(px.shape), "data": base64.b64encode(px.contiguous().numpy().tobytes()).decode()}
+            out["pixels"] = {"shape": list(px.shape), "data": base64.b64encode(np.ascontiguousarray(px).tobytes()).decode()}
         return out
     if kind == "rounds":
-        return {"agent": i, "batch": msg["batch"], "ratios": msg["ratio"][:ROUNDS].numpy()}
+        return {"agent": i, "batch": msg["batch"], "ratios": np.asarray(msg["ratio"][:ROUNDS])}
     if kind == "result":
         return {"agent": i, "batch": msg["batch"], "classes": msg["classes"].tolist(), "error": msg["error"],
                 "rounds": msg["rounds"]}
