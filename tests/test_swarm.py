@@ -32,7 +32,7 @@ TEST_IMAGES = 1000
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("graph", ["directed-ring", "complete"])
+@pytest.mark.parametrize("graph", ["complete"])  # directed-ring: test_garbage_on_every_key_... checks the same on its swarm
 def test_swarm_eval_predicts_like_the_vectorized_evaluator(graph, checkpoint, test_set, swarm, tmp_path):
     pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     s = swarm("--eval", str(checkpoint), "--agents", "3", "--graph", graph, "--test-subset", str(TEST_IMAGES),
@@ -344,10 +344,13 @@ def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm
     from bus import keys, wire
     from bus.session import BusConfig, close_session, open_session
 
-    pred_csv = tmp_path / "pred.csv"
+    """Garbage on every key of a directed-ring swarm: dropped and counted by every process, and the swarm still
+    predicts exactly like the vectorized evaluator (test_swarm_eval_predicts_like_the_vectorized_evaluator's checks
+    on this graph, made on this swarm: one swarm fewer)."""
+    pred_csv, summary = tmp_path / "pred.csv", tmp_path / "summary.json"
     count, n = 640, 3
     s = swarm("--eval", str(checkpoint), "--agents", str(n), "--graph", "directed-ring", "--test-subset", str(count),
-              "--predictions", str(pred_csv), "--run", "flood")
+              "--predictions", str(pred_csv), "--summary", str(summary), "--run", "flood")
     hub = s.wait_line(r"hub (tcp/\S+)")[1].group(1)
     session = open_session(BusConfig(hub=hub))
     stop = threading.Event()
@@ -388,9 +391,12 @@ def test_garbage_on_every_key_is_dropped_and_counted(checkpoint, test_set, swarm
         close_session(session)
     assert rc == 0, s.text()
     assert sent["n"] > 1000
-    _, predicted = read_predictions(pred_csv)
+    labels, predicted = read_predictions(pred_csv)
     ev, *_ = vectorized(checkpoint, test_set, "directed-ring", n, count)
-    assert predicted == ev.predicted.tolist()
+    assert labels == test_set.labels[:count].tolist() and predicted == ev.predicted.tolist()
+    fig = json.loads(summary.read_text())
+    assert fig["failed_batches"] == 0 and fig["disagreements"] == 0 and fig["episodes"] == count
+    assert abs(fig["accuracy"] - ev.accuracy) < 1e-9
     text = s.text()
     for who in ("world", "learner", "agent 0", "agent 1", "agent 2"):
         assert re.search(rf"\[{who}\] {who}: dropped ", text), f"{who} logged no drop counts"
