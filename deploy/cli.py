@@ -45,6 +45,13 @@ def user_error(exc: BaseException) -> bool:
     return isinstance(exc, BUILTIN_USER_ERRORS) or any(isinstance(exc, c) for c in map(_loaded, USER_ERRORS) if c)
 
 
+def report_user_error(exc: BaseException, who: str = "") -> None:
+    """`maic: error: ...` in one line (with the fix, where HINTS has one); `who` names a process of several."""
+    hint = next((h for name, h in HINTS.items() if (cls := _loaded(name)) and isinstance(exc, cls)), "")
+    line = " ".join(str(exc).split())  # one line, whatever the message held
+    print(f"maic: error{f' ({who})' if who else ''}: {line}" + (f"; {hint}" if hint else ""), file=sys.stderr)
+
+
 def version() -> str:
     from importlib.metadata import PackageNotFoundError, version as installed
 
@@ -77,6 +84,18 @@ def train_process(config: dict, resume: bool) -> Path | None:
     return path
 
 
+def spawned_train_process(config: dict, resume: bool) -> None:
+    """train_process in a process that `maic train --nproc` spawned: a user error is one line, as in `maic`
+    itself, and the exit status 2 (the parent then names the process); anything else keeps its traceback."""
+    try:
+        train_process(config, resume)
+    except Exception as exc:
+        if not user_error(exc):
+            raise
+        report_user_error(exc, f"process {os.environ.get('RANK', '?')}")
+        sys.exit(2)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     # torch-free (learner/launch.py): with --nproc this process only starts the P that train
     from learner import checkpoint
@@ -93,7 +112,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if not launched or os.environ.get("RANK", "0") == "0":
         print(f"maic train: {describe(shown)}{f', {cfg.nproc} processes' if spawn else ''}{note} -> {cfg.out}", file=sys.stderr)
     if spawn:
-        launch(cfg.nproc, train_process, cfg.to_dict(), args.resume)
+        launch(cfg.nproc, spawned_train_process, cfg.to_dict(), args.resume)
     else:
         train_process(cfg.to_dict(), args.resume)
     return 0
@@ -226,9 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:
         if not user_error(exc):
             raise
-        hint = next((h for name, h in HINTS.items() if (cls := _loaded(name)) and isinstance(exc, cls)), "")
-        line = " ".join(str(exc).split())  # one line, whatever the message held
-        print(f"maic: error: {line}" + (f"; {hint}" if hint else ""), file=sys.stderr)
+        report_user_error(exc)
         return 2
     except KeyboardInterrupt:
         print("maic: interrupted", file=sys.stderr)

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from deploy.cli import main
+from deploy.cli import build_parser, main
 
 REPO = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -153,6 +153,20 @@ def test_user_errors_are_one_line_and_exit_2(case, tmp_path, capsys):
     captured = capsys.readouterr()
     _assert_user_error(rc, captured.err, *fragments)
     assert captured.out == ""
+
+
+def test_a_user_error_in_a_spawned_process_of_nproc_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    """What each process `maic train --nproc` spawns runs (deploy/cli.spawned_train_process): a missing dataset is one
+    line naming the process, and exit status 2, which learner/launch.py then reports (tests/test_launch.py)."""
+    from deploy.cli import spawned_train_process
+    from deploy.flags import config_from_args
+
+    args = build_parser().parse_args(["train", *TINY, "--data-dir", "/nonexistent", "--no-download", "--out", str(tmp_path / "r")])
+    monkeypatch.setenv("RANK", "1")
+    with pytest.raises(SystemExit) as exc:
+        spawned_train_process(config_from_args(args).to_dict(), False)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("maic: error (process 1): ") and "/nonexistent" in err[0]
 
 
 @pytest.mark.slow

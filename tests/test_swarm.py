@@ -135,8 +135,9 @@ def _per_agent(net, images, p0, mix, wcfg, actions):
 def test_training_through_the_swarm_is_the_vectorized_trainers_bit_for_bit(swarm, tmp_path, test_set):
     """Two short stages at f=8 through `maic swarm --train` and `maic train`: the same weights, Adam state and
     metrics (the agents draw the trainer's moves, agents/draws.py, and the learner replays them on the trainer's
-    path), and test accuracy rises (34-43% over seeds 0-7 from about 10% at this budget). The images are shifted
-    (--augment-shift 1): the world serves its agents the trainer's shifted pixels, and the learner replays those.
+    path), and test accuracy rises (from about 10% to 30.6% at seed 0; 34-43% over seeds 0-7 without the shifts). The
+    images are shifted (--augment-shift 1): the world serves its agents the trainer's shifted pixels, which the
+    learner replays.
 
     Stage 1's bits are the trainer's on any machine (its moves are integers drawn from the seeds). A sampled
     move of stage 2 compares a uniform with π's CDF, which an agent's own forward pass rounds in the last bit
