@@ -18,8 +18,9 @@ import torch
 
 from learner.distributed import Group
 
+# --augment-shift: each process takes its share of the batch's shifts too
 ARGS = ["--train-subset", "129", "--test-subset", "200", "--batch-size", "64", "--rollouts", "3",
-        "--horizon", "5", "--epochs-policy", "1", "--no-progress", "--threads", "1"]
+        "--horizon", "5", "--epochs-policy", "1", "--augment-shift", "1", "--no-progress", "--threads", "1"]
 
 
 def maic_train(out, *extra, data):
