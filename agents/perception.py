@@ -47,7 +47,6 @@ def perceive_rows(
     return percept if inverse is None else gather_rows(percept, inverse)
 
 
-
 def perceive_each(
     net: AgentNet, images: torch.Tensor, image_index: torch.Tensor, poses: torch.Tensor, window: int, decide: bool,
     trains: bool | None = None,

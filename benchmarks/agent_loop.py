@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             order = (("as is", real), ("every row", every_row))
             ep = batch(policy, k % 20)  # both ways run the same batch
             for name, fn in order if k % 2 else order[::-1]:
-                episode.perceive_rows = fn  # R = 1 calls agent_step.perceive either way
+                episode.perceive_rows = fn  # (R = 1 calls perceive_each either way)
                 try:
                     t0 = time.thread_time()
                     episode.run_episodes(net, ep, 0, torch.ones(1, 1), 1, lambda t, m: None, lambda t: inbox, True)

@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
 
     # left: every run whole; right: the same curves near the top, where the targets lie (--zoom, %)
-    fig, (ax, top) = plt.subplots(1, 2, figsize=(11, 4.6), dpi=110, gridspec_kw={"width_ratios": [1, 1]})
+    fig, (ax, top) = plt.subplots(1, 2, figsize=(11, 4.6), dpi=110)
     lowest = 100.0
     for run in args.runs:
         x, y = curve(Path(run))

@@ -19,9 +19,9 @@ import torch
 
 from agents import step as agent_step
 from agents import world
-from agents.perception import perceive_rows
 from agents.config import WorldConfig
 from agents.net import AgentNet
+from agents.perception import perceive_rows
 from bus import wire
 from learner import sampled
 from learner import sampled_all

@@ -25,8 +25,10 @@ BATCHES = 16  # batches whose traces are kept while they run
 def softmax(scores) -> np.ndarray:
     """The class probabilities of each row of `scores` (float32, as torch.softmax gives them)."""
     x = np.asarray(scores, dtype=np.float32)
-    e = np.exp(x - x.max(axis=-1, keepdims=True)) if x.size else x
-    return e / e.sum(axis=-1, keepdims=True) if x.size else x
+    if not x.size:  # no rows (max of nothing is undefined)
+        return x
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
 
 
 def digest(kind: str, msg: dict) -> dict[str, Any]:
