@@ -4,7 +4,7 @@ Every `maic swarm` process used to be a fresh interpreter (`python -m deploy.cli
 `import torch` again: 2.3 s of CPU and ~350 MB of PSS each, so 64 agents did not fit in 24 GB. Here
 the supervisor asks Python's multiprocessing *forkserver* for each child: a server process, started
 by exec (so it shares nothing with the supervisor's Zenoh session) before any child, imports PRELOAD
-once — torch, the agent, the world, the learner, the optimizer's torch._dynamo — and forks a child
+once — torch, the agent, the world, the learner — and forks a child
 per request. The children share those pages copy-on-write (PSS splits them), and a child is running
 its own code milliseconds after the request. The rules fork imposes (bus/session.py, DESIGN.md) hold
 by construction: the server opens no Zenoh session and runs no torch parallel region before it
@@ -31,11 +31,9 @@ import sys
 from pathlib import Path
 from typing import Iterator, Sequence
 
-# what the server imports once (its import cost and memory are then shared by every child); a training's
-# server imports torch._dynamo first, which torch.optim's first optimizer imports (1.6-1.8 s of CPU, the
-# learner's alone): an evaluation has no optimizer, so its server skips it
+# what the server imports once (its import cost and memory are then shared by every child); no torch._dynamo,
+# which only torch.optim would import: the learner's optimizer is learner/adam.py's
 PRELOAD = ["deploy.forkserver_preload"]
-TRAINING_PRELOAD = ["torch._dynamo", *PRELOAD]
 
 log = logging.getLogger("maic.swarm")
 
@@ -44,18 +42,18 @@ _context = None
 _announced = False
 
 
-def context(training: bool = True):
+def context():
     """The forkserver context, made once per supervisor (the server starts with the first child)."""
     global _context
     if _context is None:
         _context = multiprocessing.get_context("forkserver")
-        _context.set_forkserver_preload(TRAINING_PRELOAD if training else PRELOAD)
+        _context.set_forkserver_preload(PRELOAD)
     return _context
 
 
-def start_early(training: bool = True) -> None:
+def start_early() -> None:
     """Start the server now (it preloads while the supervisor opens the hub and writes the plan)."""
-    context(training)
+    context()
     multiprocessing.forkserver.ensure_running()
     _announce()
 

@@ -1,8 +1,8 @@
 """What the fork server imports once for every child of a swarm (deploy/forkserver.py).
 
-Everything an agent, the world or the learner imports at start-up (a training's server imports
-torch._dynamo before this: deploy/forkserver.py's TRAINING_PRELOAD); importing here is all it does:
-no Zenoh session, no torch parallel region, no thread, so forking after it is safe.
+Everything an agent, the world or the learner imports at start-up (not torch._dynamo: the learner's
+optimizer is learner/adam.py's, which needs none); importing here is all it does: no Zenoh session, no
+torch parallel region, no thread, so forking after it is safe.
 """
 import torch  # noqa: F401
 

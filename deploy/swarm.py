@@ -224,7 +224,7 @@ def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -
     swarm = plan.swarm
     capacity.check(plan.train.agents, swarm.start, swarm.mode_for(plan.train.agents))  # before anything starts
     if swarm.start == "fork":
-        start_early(training=plan.mode == "train")
+        start_early()
     session, node = None, None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
         where = f"zenoh config {swarm.zenoh_config}"

@@ -13,7 +13,7 @@ import os
 import pickle
 import zipfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from agents.config import DictConfig, ModelConfig
 from learner import metrics
@@ -22,6 +22,15 @@ if TYPE_CHECKING:  # torch is imported by the functions that read or write one: 
     import torch
 
     from agents.net import AgentNet
+
+
+class Optimizer(Protocol):
+    """What a checkpoint keeps of an optimizer: learner/adam.Adam, or a torch.optim one (the CNN baseline's)."""
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None: ...
+
 
 FORMAT = "maic-checkpoint"
 VERSION = 1
@@ -158,7 +167,7 @@ def load_swarm_run(path: str | os.PathLike, config: dict[str, Any]) -> tuple[Pat
 def payload(
     config: DictConfig,
     model: torch.nn.Module,
-    optimizer: torch.optim.Optimizer | None,
+    optimizer: Optimizer | None,
     epoch: int,
     row: dict[str, Any],
     stage: int | None = None,
@@ -193,7 +202,7 @@ def payload(
     return out
 
 
-def restore(state: dict[str, Any], model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None,
+def restore(state: dict[str, Any], model: torch.nn.Module, optimizer: Optimizer | None = None,
             log: str | os.PathLike | None = None) -> int:
     """Continue from checkpoint `state`: its weights into `model`, its optimizer state into
     `optimizer` (pass None where the optimizer changed, e.g. a new stage), torch's RNG where it was

@@ -21,6 +21,7 @@ from agents.draws import batch_draws
 from agents.graph import BUILTINS, Graph, is_builtin
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import checkpoint, metrics
+from learner.adam import Adam
 from learner.augment import batch_images
 from learner.config import TrainConfig, describe, resumed
 from learner.distributed import SINGLE, Group, from_environment
@@ -74,24 +75,25 @@ def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: Image
     return Run(cfg, train_set, test_set, graph, graph.mix_matrix().to(cfg.device), net)
 
 
-def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> torch.optim.Optimizer:
+def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> Adam:
     """Adam over the stage's modules; the others are frozen (requires_grad off). Stage 2 trains
     the decision modules alone, or every module with --policy-trains all."""
     everything = PERCEPTION_MODULES + DECISION_MODULES
     trained = PERCEPTION_MODULES if stage == 1 else everything if cfg.policy_trains == "all" else DECISION_MODULES
     for name in everything:
         getattr(net, name).requires_grad_(name in trained)
-    # fused: one kernel for all parameters instead of a dozen small ops per tensor (5% of an update)
-    return torch.optim.Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy, fused=True)
+    # torch.optim.Adam(fused=True)'s kernel (one for all parameters instead of a dozen small ops per tensor: 5% of
+    # an update), called without torch.optim, whose first call imports torch._dynamo (learner/adam.py)
+    return Adam(net.parameters_of(trained), lr=cfg.lr if stage == 1 else cfg.lr_policy)
 
 
-def set_learning_rate(opt: torch.optim.Optimizer, cfg: TrainConfig, epoch: int) -> None:
+def set_learning_rate(opt: Adam, cfg: TrainConfig, epoch: int) -> None:
     """--lr-schedule: the rate of 0-based epoch `epoch` into every parameter group."""
     for group in opt.param_groups:
         group["lr"] = learning_rate(cfg, epoch)
 
 
-def train_epoch(run: Run, opt: torch.optim.Optimizer, epoch: int, progress: bool = True, tb: Writer | None = None) -> dict[str, float]:
+def train_epoch(run: Run, opt: Adam, epoch: int, progress: bool = True, tb: Writer | None = None) -> dict[str, float]:
     """One epoch of updates; `tb` (--tensorboard) also gets each update's loss, reward, accuracy and images/s.
 
     With a group of P processes (--nproc), each runs its share of every batch's images with the
