@@ -141,8 +141,11 @@ class Trainer:
         v = st["version"]
         if why == "restart":
             self.node.stats.rewinds += 1
+            # the journaled slots from v on: each runs again (batches complete out of order, so slots below the
+            # journal's position can be missing: those run for the first time)
+            again = sum(1 for slot in self.journal.state.slots if slot >= v)
             log.warning("the learner restarted at weights version %d (its checkpoint): the schedule goes on from slot %d, "
-                        "running again the %d batch(es) whose updates it lost", v, v, max(0, self.journal.state.position - v))
+                        "running again the %d batch(es) it had run from there", v, v, again)
         elif v:
             log.info("the learner is at weights version %d: the schedule goes on from slot %d of %d", v, v, self.total)
         if st["note"]:
