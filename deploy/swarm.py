@@ -36,6 +36,7 @@ from bus.node import BusNode
 from bus.session import close_session, free_port, open_session
 from deploy import capacity
 from deploy.capacity import oom_hint
+from deploy import shared_forkserver
 from deploy.forkserver import Forked, start_early
 from deploy.forkserver import stop as stop_fork_server
 from deploy.plan import FILE as PLAN_FILE
@@ -66,14 +67,17 @@ def describe_exit(rc: int) -> str:
 class Child:
     name: str  # "world", "learner", "agent 3"
     argv: list[str]
-    proc: subprocess.Popen | Forked | None = None
+    proc: subprocess.Popen | Forked | shared_forkserver.Remote | None = None
     restarts: int = 0
     restart_argv: list[str] | None = None  # argv for a restart (the learner adds --resume)
     fork: bool = False  # forked from the preloaded server (deploy/forkserver.py) instead of exec'd
 
     def start(self, restart: bool = False) -> None:
         argv = self.restart_argv if restart and self.restart_argv else self.argv
-        if self.fork:
+        shared = shared_forkserver.address()
+        if self.fork and shared:  # MAIC_FORK_SERVER: a warm server that outlives this swarm
+            self.proc = shared_forkserver.Remote(shared, argv[3:])
+        elif self.fork:
             self.proc = Forked(argv[3:])  # argv without `python -m deploy.cli`
         else:
             self.proc = subprocess.Popen(argv, start_new_session=True)
@@ -223,7 +227,8 @@ def wait_for_watcher(session, run: str, watch: Child) -> None:
 def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -> int:
     swarm = plan.swarm
     capacity.check(plan.train.agents, swarm.start, swarm.mode_for(plan.train.agents))  # before anything starts
-    if swarm.start == "fork":
+    own_server = swarm.start == "fork" and not shared_forkserver.address()
+    if own_server:
         start_early()
     session, node = None, None
     if swarm.zenoh_config:  # every process uses the file; the hub (if any) is wherever it says
@@ -265,7 +270,7 @@ def _launch(plan: SwarmPlan, watch_port: int = -1, graph: Graph | None = None) -
         return rc
     finally:
         close_session(session)
-        if swarm.start == "fork":
+        if own_server:
             stop_fork_server()
         if plan.mode != "train":
             shutil.rmtree(folder, ignore_errors=True)

@@ -6,7 +6,8 @@ needs MNIST fails, saying how to point at it, when it is absent (a skip would hi
 suite did not run).
 
 The swarm fixtures: `swarm` starts `maic swarm ...` in the background (tests/support/swarm.py) and
-checks that no process is left behind; `checkpoint` is one small trained checkpoint for the whole
+checks that no process is left behind; every swarm of a worker forks its children from one shared
+fork server (`shared_fork_server`; `own_fork_server` for the tests of a lone swarm's own); `checkpoint` is one small trained checkpoint for the whole
 session; `test_set` the MNIST test set. Slow tests (processes, training) are marked `slow`:
 `python -m pytest -m "not slow" -n auto` is the quick tier; `-n auto` (pytest-xdist, the README's command) spreads
 the tests over the cores, slow ones first, with the tests of one expensive fixture in one worker.
@@ -14,6 +15,10 @@ the tests over the cores, slow ones first, with the tests of one expensive fixtu
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -21,6 +26,7 @@ import torch
 
 from agents.data import ImageSet, load_dataset
 from agents.sources import data_dir
+from deploy import shared_forkserver
 from support.swarm import Swarm, stop_all
 
 # One torch thread unless MAIC_TEST_THREADS says otherwise: the development machines have two
@@ -107,6 +113,34 @@ def _schedule_for_workers(items) -> None:
 
 
 # ------------------------------------------------------------------------------------ swarms
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_fork_server(request):
+    """One warm fork server per worker for every swarm of the session (deploy/shared_forkserver.py): each `maic
+    swarm` a test starts forks its children from it, through MAIC_FORK_SERVER in the environment the test's
+    processes inherit, instead of starting a server of its own (2.4 s of CPU each). Only where slow tests (the
+    ones with processes) run; the tests of a lone swarm's own server ask for `own_fork_server`."""
+    if os.environ.get(shared_forkserver.ENV) or not any(item.get_closest_marker("slow") for item in request.session.items):
+        yield None
+        return
+    path = os.path.join(tempfile.mkdtemp(prefix="maic-fork-"), "socket")  # a Unix socket's path: ≤ 107 bytes
+    server = subprocess.Popen([sys.executable, "-m", "deploy.shared_forkserver", path], stdin=subprocess.PIPE,
+                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    os.environ[shared_forkserver.ENV] = path
+    try:
+        yield path
+    finally:
+        os.environ.pop(shared_forkserver.ENV, None)
+        server.stdin.close()  # its owner's end: the server ends
+        server.wait(timeout=30)
+        shutil.rmtree(os.path.dirname(path), ignore_errors=True)
+
+
+@pytest.fixture
+def own_fork_server(monkeypatch):
+    """This test's swarms start their own fork server (deploy/forkserver.py), as a lone `maic swarm` does."""
+    monkeypatch.delenv(shared_forkserver.ENV, raising=False)
 
 
 @pytest.fixture

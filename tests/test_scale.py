@@ -56,7 +56,8 @@ class PeakMemory(threading.Thread):
 
 
 @pytest.mark.slow
-def test_32_forked_agents_predict_like_the_evaluator_within_their_memory_budget(checkpoint, test_set, swarm, tmp_path):
+def test_32_forked_agents_predict_like_the_evaluator_within_their_memory_budget(checkpoint, test_set, own_fork_server, swarm,
+                                                                               tmp_path):
     n, count, graph = 32, 256, "random:p=0.1,seed=1"
     pred = tmp_path / "pred.csv"
     s = swarm("--eval", str(checkpoint), "--agents", str(n), "--graph", graph, "--test-subset", str(count),

@@ -312,7 +312,7 @@ def test_sigkill_of_an_agent_is_reported_and_recovered_after_restart(checkpoint,
 
 
 @pytest.mark.slow
-def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
+def test_sigkill_without_restarts_shuts_everything_down(checkpoint, own_fork_server, swarm):
     # 10,000 images in batches of 8 episodes: still running when the signal comes, however fast the machine
     s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000", "--episodes", "8")
     s.wait_line(r"\[agent 1\] agent 1: weights version")
@@ -323,7 +323,7 @@ def test_sigkill_without_restarts_shuts_everything_down(checkpoint, swarm):
 
 
 @pytest.mark.slow
-def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, swarm):
+def test_ctrl_c_shuts_the_swarm_down_without_orphans(checkpoint, own_fork_server, swarm):
     # 10,000 images in batches of 8 episodes: still running when the signal comes, however fast the machine
     s = swarm("--eval", str(checkpoint), "--agents", "2", "--graph", "complete", "--test-subset", "10000", "--episodes", "8")
     s.wait_line(r"\[agent 1\] agent 1: weights version")

@@ -1,0 +1,68 @@
+"""deploy/shared_forkserver.py: one warm server forks the children of many swarms, each child with its requester's
+directory, environment and standard streams, and its exit reported as subprocess reports it.
+
+The rest of the suite's swarms run through one such server per worker (tests/conftest.py); here a server of the
+test's own is checked directly."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from deploy.shared_forkserver import Remote, _connect
+
+
+@pytest.fixture
+def server(tmp_path):
+    path = str(tmp_path / "s")
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.shared_forkserver", path], stdin=subprocess.PIPE)
+    yield path, proc
+    if proc.poll() is None:
+        proc.stdin.close()
+        proc.wait(timeout=30)
+
+
+@pytest.mark.slow
+def test_children_take_the_requesters_directory_environment_streams_and_exit(server, tmp_path, monkeypatch, capfd, mnist_dir):
+    path, proc = server
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    monkeypatch.setenv("MAIC_DATA_DIR", str(mnist_dir))
+    child = Remote(path, ["train", "--train-subset", "16", "--test-subset", "16", "--epochs-walk", "1", "--epochs-policy", "0",
+                          "--batch-size", "16", "--no-download", "--out", "relative", "--threads", "1"])
+    assert child.wait(timeout=120) == 0 and child.returncode == 0
+    assert (here / "relative" / "last.pt").is_file()  # the requester's working directory, its MAIC_DATA_DIR
+    assert "relative/last.pt" in capfd.readouterr().out  # the requester's stdout
+    monkeypatch.setenv("MAIC_DATA_DIR", str(tmp_path / "nothing here"))
+    failing = Remote(path, ["eval", "mnist-f4t7", "--no-download", "--test-subset", "8"])
+    assert failing.wait(timeout=60) == 2  # a user error's exit code
+    assert "nothing here" in capfd.readouterr().err  # the environment of this request, not the server's or the last one's
+    assert proc.poll() is None  # the server serves on
+
+
+@pytest.mark.slow
+def test_a_killed_child_reports_the_signal_and_the_server_ends_with_its_owner(server):
+    path, proc = server
+    child = Remote(path, ["watch", "--hub", "tcp/127.0.0.1:9", "--port", "0"])
+    assert child.poll() is None
+    with pytest.raises(subprocess.TimeoutExpired):
+        child.wait(timeout=0.5)
+    assert os.getpgid(child.pid) == child.pid  # a session of its own, as deploy/forkserver.py's children
+    child.kill()
+    assert child.wait(timeout=30) == -signal.SIGKILL and child.poll() == -signal.SIGKILL
+    child.send_signal(signal.SIGTERM)  # after its end: nothing to signal, no error
+    proc.stdin.close()
+    assert proc.wait(timeout=30) == 0
+    assert not os.path.exists(path)
+
+
+def test_no_server_is_one_clear_error(tmp_path):
+    start = time.monotonic()
+    with pytest.raises(OSError, match="MAIC_FORK_SERVER"):
+        _connect(str(tmp_path / "absent"), timeout=0.3)
+    assert time.monotonic() - start < 5
