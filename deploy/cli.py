@@ -28,7 +28,8 @@ __version__ = "0.1.0"  # the fallback of --version without installed metadata; p
 # come from a module that was imported, so the classes of the loaded modules are all there is to catch.
 USER_ERRORS = ("agents.data:DataError", "agents.graph:GraphError", "learner.checkpoint:CheckpointError",
                "deploy.capacity:CapacityError", "bus.session:BusError", "learner.world_node:WorldError",
-               "learner.tensorboard:TensorBoardMissing", "deploy.keys:KeysMissing", "learner.launch:ProcessFailed")
+               "learner.tensorboard:TensorBoardMissing", "deploy.keys:KeysMissing", "learner.launch:ProcessFailed",
+               "deploy.shared_forkserver:ForkServerMissing")
 BUILTIN_USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError)
 HINTS = {  # the fix, where the exception's own message names only the cause
     "learner.world_node:WorldError": "check that every process runs with the same --run and --hub, or raise --join-timeout",

@@ -118,7 +118,23 @@ def _no_main() -> Iterator[None]:
         main.__dict__.update(saved)
 
 
-class Forked:
+class Signalled:
+    """send_signal and kill as subprocess.Popen has them, for a child class with pid and poll()."""
+
+    pid: int
+
+    def poll(self) -> int | None:
+        raise NotImplementedError
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+class Forked(Signalled):
     """A forked child with subprocess.Popen's pid, poll, wait, send_signal, kill and returncode."""
 
     def __init__(self, argv: Sequence[str]):
@@ -140,10 +156,3 @@ class Forked:
         if self.poll() is None:
             raise subprocess.TimeoutExpired(f"forked {self.pid}", timeout or 0.0)
         return self.returncode
-
-    def send_signal(self, sig: int) -> None:
-        if self.poll() is None:
-            os.kill(self.pid, sig)
-
-    def kill(self) -> None:
-        self.send_signal(signal.SIGKILL)

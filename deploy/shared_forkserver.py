@@ -22,6 +22,7 @@ tests/conftest.py runs one per pytest worker; tests/test_shared_forkserver.py ch
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import selectors
@@ -33,8 +34,14 @@ import sys
 import time
 from typing import Sequence
 
+from deploy.forkserver import PRELOAD, Signalled, _child
+
 ENV = "MAIC_FORK_SERVER"
 _CODE = struct.Struct("!q")
+
+
+class ForkServerMissing(RuntimeError):
+    """MAIC_FORK_SERVER names a socket where no server answers."""
 
 
 def address() -> str | None:
@@ -42,7 +49,7 @@ def address() -> str | None:
     return os.environ.get(ENV) or None
 
 
-class Remote:
+class Remote(Signalled):
     """A child forked by the shared server at `path`, with subprocess.Popen's pid, poll, wait, send_signal,
     kill and returncode (deploy/forkserver.Forked's interface)."""
 
@@ -65,16 +72,13 @@ class Remote:
             self._read_code()
         return self.returncode
 
-    def send_signal(self, sig: int) -> None:
-        if self.poll() is None:
-            os.kill(self.pid, sig)
-
-    def kill(self) -> None:
-        self.send_signal(signal.SIGKILL)
-
     def _read_code(self) -> None:
         data = self._sock.recv(_CODE.size)
-        # the server gone before it reaped the child (it ends only when its owner is done): what it last knew
+        # no code: the server ended before reaping the child (it ends when its owner closes it, after the swarms);
+        # the child, in a session of its own, is killed so that nothing runs on unsupervised
+        if len(data) != _CODE.size:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
         self.returncode = _CODE.unpack(data)[0] if len(data) == _CODE.size else -signal.SIGKILL
         self._sock.close()
 
@@ -93,7 +97,8 @@ def _recv(sock: socket.socket) -> bytes:
 
 
 def _connect(path: str, timeout: float) -> socket.socket:
-    """Connect, waiting while the server is still importing (its socket appears once it is ready)."""
+    """Connect, waiting while the server is still importing (its socket appears once it is ready); a folder that
+    does not exist is no server starting."""
     deadline = time.monotonic() + timeout
     while True:
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -102,16 +107,15 @@ def _connect(path: str, timeout: float) -> socket.socket:
             return sock
         except (FileNotFoundError, ConnectionRefusedError):
             sock.close()
-            if time.monotonic() > deadline:
-                raise OSError(f"no shared fork server at {path} ({ENV}) within {timeout:.0f} s") from None
+            if time.monotonic() > deadline or not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+                raise ForkServerMissing(f"{ENV}={path}: no shared fork server answers there (start one with "
+                                        f"`python -m deploy.shared_forkserver {path}`, or unset {ENV})") from None
             time.sleep(0.05)
 
 
 def serve(path: str) -> None:
     """Preload, listen at `path`, fork a child per request until standard input closes."""
     import importlib
-
-    from deploy.forkserver import PRELOAD
 
     for module in PRELOAD:
         importlib.import_module(module)
@@ -171,8 +175,6 @@ def _fork(conn: socket.socket, children: dict[int, socket.socket], closing) -> N
         os.chdir(request["cwd"])
         os.environ.clear()
         os.environ.update(request["env"])
-        from deploy.forkserver import _child
-
         _child(request["argv"])
         os._exit(0)  # _child leaves by os._exit itself
     for fd in fds:

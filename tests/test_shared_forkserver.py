@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from deploy.shared_forkserver import Remote, _connect
+from deploy.shared_forkserver import ForkServerMissing, Remote, _connect
 
 
 @pytest.fixture
@@ -56,13 +56,39 @@ def test_a_killed_child_reports_the_signal_and_the_server_ends_with_its_owner(se
     child.kill()
     assert child.wait(timeout=30) == -signal.SIGKILL and child.poll() == -signal.SIGKILL
     child.send_signal(signal.SIGTERM)  # after its end: nothing to signal, no error
-    proc.stdin.close()
+    orphan = Remote(path, ["watch", "--hub", "tcp/127.0.0.1:9", "--port", "0"])
+    proc.stdin.close()  # the owner is done: the server ends, and a child it can no longer report on is ended too
     assert proc.wait(timeout=30) == 0
     assert not os.path.exists(path)
+    assert orphan.wait(timeout=30) == -signal.SIGKILL
+    deadline = time.monotonic() + 10
+    while _alive(orphan.pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(orphan.pid)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 def test_no_server_is_one_clear_error(tmp_path):
     start = time.monotonic()
-    with pytest.raises(OSError, match="MAIC_FORK_SERVER"):
-        _connect(str(tmp_path / "absent"), timeout=0.3)
+    with pytest.raises(ForkServerMissing, match="MAIC_FORK_SERVER"):
+        _connect(str(tmp_path / "absent"), timeout=0.3)  # a folder that exists: waited for, then refused
+    with pytest.raises(ForkServerMissing, match="python -m deploy.shared_forkserver"):
+        _connect(str(tmp_path / "no such folder" / "s"), timeout=60)  # no folder: no server starting, at once
     assert time.monotonic() - start < 5
+
+
+def test_maic_swarm_says_so_in_one_line(tmp_path, monkeypatch, capsys):
+    from deploy.cli import main
+
+    monkeypatch.setenv("MAIC_FORK_SERVER", str(tmp_path / "no such folder" / "s"))
+    assert main(["swarm", "--eval", "mnist-f4t7", "--agents", "2", "--test-subset", "8", "--no-download",
+                 "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("maic: error:") and "no shared fork server answers there" in err[-1]
