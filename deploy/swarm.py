@@ -34,9 +34,8 @@ from agents.swarm_config import SwarmConfig
 from bus import keys
 from bus.node import BusNode
 from bus.session import close_session, free_port, open_session
-from deploy import capacity
+from deploy import capacity, shared_forkserver
 from deploy.capacity import oom_hint
-from deploy import shared_forkserver
 from deploy.forkserver import Forked, start_early
 from deploy.forkserver import stop as stop_fork_server
 from deploy.plan import FILE as PLAN_FILE
