@@ -1,8 +1,8 @@
 """Adam exactly as torch.optim.Adam(fused=True) computes it, without torch.optim: no torch._dynamo.
 
 torch.optim's Optimizer imports torch._dynamo at the first call of any of its methods (its
-decorators switch dynamo off lazily): 1.35 s of CPU and tens of MB in every process that trains —
-each `maic train`, each swarm learner and each fork server that preloads for one. The update itself
+decorators switch dynamo off lazily): about 2 s of CPU and 150 MB in every process that trains — each
+`maic train`, each swarm learner and each fork server that preloaded it for one (docs/PERFORMANCE.md). The update itself
 is two calls, those of torch.optim.adam._fused_adam: every parameter's step count + 1, then one
 torch._fused_adam_ over all parameters. This class makes those calls, keeps the same state (step,
 exp_avg, exp_avg_sq per parameter) and writes and reads torch.optim's state_dict format, so

@@ -85,7 +85,8 @@ def test_training_imports_no_torch_dynamo():
             "from learner.config import TrainConfig\nfrom learner.train import make_optimizer\n"
             "net = AgentNet(ModelConfig(window=4, image_height=12, image_width=12))\n"
             "opt = make_optimizer(net, 1, TrainConfig())\n"
+            "before = net.predict[0].weight.clone()\n"
             "net.predict(torch.randn(3, 64)).sum().backward()\nopt.step(); opt.zero_grad()\n"
-            "print('torch._dynamo' in sys.modules, 'torch.optim' in sys.modules and hasattr(sys.modules['torch.optim'], 'Adam'))\n")
+            "print(not torch.equal(before, net.predict[0].weight), 'torch._dynamo' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out[0] == "False", out
+    assert out == ["True", "False"], out  # it updated, and without torch._dynamo
