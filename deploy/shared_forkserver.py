@@ -74,13 +74,15 @@ class Remote(Signalled):
 
     def _read_code(self) -> None:
         data = self._sock.recv(_CODE.size)
+        self._sock.close()
+        if len(data) == _CODE.size:
+            self.returncode = _CODE.unpack(data)[0]
+            return
         # no code: the server ended before reaping the child (it ends when its owner closes it, after the swarms);
         # the child, in a session of its own, is killed so that nothing runs on unsupervised
-        if len(data) != _CODE.size:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, signal.SIGKILL)
-        self.returncode = _CODE.unpack(data)[0] if len(data) == _CODE.size else -signal.SIGKILL
-        self._sock.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, signal.SIGKILL)
+        self.returncode = -signal.SIGKILL
 
 
 def _readable(sock: socket.socket, timeout: float | None) -> bool:
@@ -145,17 +147,21 @@ def serve(path: str) -> None:
                 elif not sys.stdin.buffer.read1(4096):
                     return
     finally:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(path)
-        except OSError:
-            pass
 
 
 def _fork(conn: socket.socket, children: dict[int, socket.socket], closing) -> None:
+    fds: list[int] = []
     try:
         message, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
         request = json.loads(message)
-    except (OSError, ValueError):
+        if len(fds) != 3 or not (isinstance(request, dict) and isinstance(request.get("argv"), list)
+                                 and isinstance(request.get("env"), dict) and isinstance(request.get("cwd"), str)):
+            raise ValueError("not a request")
+    except (OSError, ValueError):  # not one of Remote's requests: dropped, the requester sees the connection close
+        for fd in fds:
+            os.close(fd)
         conn.close()
         return
     pid = os.fork()

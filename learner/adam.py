@@ -2,8 +2,8 @@
 
 torch.optim's Optimizer imports torch._dynamo at the first call of any of its methods (its
 decorators switch dynamo off lazily): about 2 s of CPU and 150 MB in every process that trains — each
-`maic train`, each swarm learner and each fork server that preloaded it for one (docs/PERFORMANCE.md). The update itself
-is two calls, those of torch.optim.adam._fused_adam: every parameter's step count + 1, then one
+`maic train`, each swarm learner and each fork server that preloaded it for one (docs/PERFORMANCE.md).
+The update itself is two calls, those of torch.optim.adam._fused_adam: every parameter's step count + 1, then one
 torch._fused_adam_ over all parameters. This class makes those calls, keeps the same state (step,
 exp_avg, exp_avg_sq per parameter) and writes and reads torch.optim's state_dict format, so
 checkpoints load into either. tests/test_adam.py checks the bits of many updates and a resume
@@ -18,6 +18,7 @@ import torch
 DEFAULTS = {"betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0, "amsgrad": False, "maximize": False,
             "foreach": None, "capturable": False, "differentiable": False, "fused": True,
             "decoupled_weight_decay": False}  # torch.optim.Adam's group keys, so that its state_dict is ours
+FUSED_DEVICES = ("cpu", "cuda", "mps", "xpu")  # where torch's fused Adam kernel runs
 
 
 class Adam:
@@ -28,8 +29,9 @@ class Adam:
         self.param_groups: list[dict[str, Any]] = [{"params": list(params), "lr": lr, **DEFAULTS}]
         self.state: dict[torch.Tensor, dict[str, torch.Tensor]] = {}
         for p in self.param_groups[0]["params"]:
-            if not (p.is_floating_point() and (p.device.type in ("cpu", "cuda", "mps", "xpu"))):
-                raise ValueError(f"fused Adam takes floating-point parameters on cpu/cuda, not {p.dtype} on {p.device}")
+            if not (p.is_floating_point() and p.device.type in FUSED_DEVICES):
+                raise ValueError(f"fused Adam takes floating-point parameters on {'/'.join(FUSED_DEVICES)}, "
+                                 f"not {p.dtype} on {p.device}")
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         for group in self.param_groups:
@@ -78,13 +80,14 @@ class Adam:
         """As torch.optim.Optimizer.load_state_dict: the saved groups' settings, the state cast to each
         parameter's device (and dtype; the step count float32, as fused Adam keeps it)."""
         saved = state_dict["param_groups"]
-        if len(saved) != len(self.param_groups) or any(len(s["params"]) != len(g["params"]) for s, g in zip(saved, self.param_groups)):
+        if len(saved) != len(self.param_groups) or any(len(s["params"]) != len(g["params"])
+                                                        for s, g in zip(saved, self.param_groups)):
             raise ValueError("loaded state dict's parameter groups do not match the optimizer's")
         by_index = {i: p for s, g in zip(saved, self.param_groups) for i, p in zip(s["params"], g["params"])}
         self.state = {}
         for i, value in state_dict["state"].items():
             p = by_index[int(i)]
-            self.state[p] = {k: (v.to(dtype=torch.float32, device=p.device) if k == "step" else v.to(dtype=p.dtype, device=p.device))
+            self.state[p] = {k: v.to(dtype=torch.float32 if k == "step" else p.dtype, device=p.device)
                              for k, v in value.items()}
         self.param_groups = [{**DEFAULTS, **{k: v for k, v in s.items() if k not in ("params", "param_names")},
                               "params": g["params"]} for s, g in zip(saved, self.param_groups)]

@@ -109,8 +109,9 @@ class Trainer:
     def _run_slot(self, slot: int) -> None:
         batch = self.batch_of(slot)
         idx = batch.image_ids
-        spec = BatchSpec(idx, batch_images(self.train_set.images, idx, batch.shifts), self.train_set.labels[idx], batch.poses0, batch.policy, "train",
-                         batch.epoch, batch.stage, slot=slot, epoch_end=slot % self.per == self.per - 1)
+        spec = BatchSpec(idx, batch_images(self.train_set.images, idx, batch.shifts), self.train_set.labels[idx],
+                         batch.poses0, batch.policy, "train", batch.epoch, batch.stage, slot=slot,
+                         epoch_end=slot % self.per == self.per - 1)
         if slot in self.journal.state.slots:
             self.node.stats.reruns += 1
         res = self.node.run_batch(spec)

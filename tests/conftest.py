@@ -8,8 +8,8 @@ suite did not run).
 The swarm fixtures: `swarm` starts `maic swarm ...` in the background (tests/support/swarm.py) and
 checks that no process is left behind; every swarm of a worker forks its children from one shared
 fork server (`shared_fork_server`; `own_fork_server` for the tests of a lone swarm's own);
-`checkpoint` is one small trained checkpoint for the whole session; `test_set` the MNIST test set. Slow tests (processes, training) are marked `slow`:
-`python -m pytest -m "not slow" -n auto` is the quick tier; `-n auto` (pytest-xdist, the README's command) spreads
+`checkpoint` is one small trained checkpoint for the whole session; `test_set` the MNIST test set.
+Slow tests (processes, training) are marked `slow`: `python -m pytest -m "not slow" -n auto` is the quick tier; `-n auto` (pytest-xdist, the README's command) spreads
 the tests over the cores, slow ones first, with the tests of one expensive fixture in one worker.
 """
 from __future__ import annotations

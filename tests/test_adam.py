@@ -49,7 +49,8 @@ def test_the_updates_are_torch_optims_bit_for_bit():
 @pytest.mark.parametrize("direction", ["ours into theirs", "theirs into ours"])
 def test_state_dicts_load_into_each_other_and_resume_the_same_bits(direction):
     net, twin = _nets(2)
-    first = Adam(net.parameters(), lr=1e-2) if direction == "ours into theirs" else torch.optim.Adam(net.parameters(), lr=1e-2, fused=True)
+    ours_first = direction == "ours into theirs"
+    first = Adam(net.parameters(), lr=1e-2) if ours_first else torch.optim.Adam(net.parameters(), lr=1e-2, fused=True)
     g = torch.Generator().manual_seed(3)
     xs = [torch.randn(4, 5, generator=g) for _ in range(8)]
     for x in xs[:4]:
@@ -59,7 +60,7 @@ def test_state_dicts_load_into_each_other_and_resume_the_same_bits(direction):
     buffer.seek(0)
     saved = torch.load(buffer)
     twin.load_state_dict(net.state_dict())
-    second = torch.optim.Adam(twin.parameters(), lr=5.0, fused=True) if direction == "ours into theirs" else Adam(twin.parameters(), lr=5.0)
+    second = torch.optim.Adam(twin.parameters(), lr=5.0, fused=True) if ours_first else Adam(twin.parameters(), lr=5.0)
     second.load_state_dict(saved)  # the saved rate (1e-2) wins, as in torch.optim
     assert second.param_groups[0]["lr"] == 1e-2
     for x in xs[4:]:

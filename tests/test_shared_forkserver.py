@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -48,6 +49,12 @@ def test_children_take_the_requesters_directory_environment_streams_and_exit(ser
 @pytest.mark.slow
 def test_a_killed_child_reports_the_signal_and_the_server_ends_with_its_owner(server):
     path, proc = server
+    junk = ((b"not json", [0, 1, 2]), (b'{"argv": ["watch"]}', [0, 1, 2]), (b'{"argv": [], "env": {}, "cwd": "/"}', []))
+    for message, fds in junk:
+        raw = _connect(path, 60)  # a request that is not Remote's: dropped, the connection closed, no child
+        socket.send_fds(raw, [message], fds)
+        assert raw.recv(8) == b""
+        raw.close()
     child = Remote(path, ["watch", "--hub", "tcp/127.0.0.1:9", "--port", "0"])
     assert child.poll() is None
     with pytest.raises(subprocess.TimeoutExpired):
