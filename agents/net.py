@@ -51,6 +51,16 @@ class GatedCell(nn.Module):
         self.recurrent_weight.copy_(torch.cat([w[:, n : 2 * n], ref.weight_hh[order]], dim=1))
         self.bias.copy_((ref.bias_ih + ref.bias_hh)[order])
 
+    @torch.no_grad()
+    def lstm_cell_state(self) -> dict[str, torch.Tensor]:
+        """The state dict of the nn.LSTMCell(3n, n) that computes what this cell does (load_lstm_cell's inverse;
+        the bias all in bias_ih)."""
+        n = self.recurrent_weight.shape[1] // 2
+        order = torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])  # an involution
+        p, r = self.percept_weight, self.recurrent_weight
+        return {"weight_ih": torch.cat([p[:, :n], r[:, :n], p[:, n:]], dim=1)[order].clone(), "weight_hh": r[:, n:][order].clone(),
+                "bias_ih": self.bias[order].clone(), "bias_hh": torch.zeros_like(self.bias)}
+
     def forward(self, pre: torch.Tensor, dbar: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
         """One update given pre = percept_weight·[b, λ] + bias (rows, 4n)."""
         n = h.shape[1]

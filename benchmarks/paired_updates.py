@@ -35,13 +35,16 @@ def main() -> None:
     parser.add_argument("--stage", type=int, choices=(1, 2), default=1)
     parser.add_argument("--updates", type=int, default=60, help="updates of each, alternated")
     parser.add_argument("--images", choices=IMAGES, default="random", help="as in train_throughput.py")
+    parser.add_argument("--init", default="", metavar="CHECKPOINT",
+                        help="start both from this checkpoint's weights (e.g. models/mnist-f4t7.pt: a trained policy)")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="time updates by the wall clock or by this process's CPU time (shared machines)")
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     cfg = config_from_args(args)
     torch.set_num_threads(max(1, cfg.threads or 1))
-    runs = {"maic": maic_update(cfg, args.stage, images=args.images), "plain": plain_update(cfg, args.stage, args.images)}
+    runs = {"maic": maic_update(cfg, args.stage, images=args.images, init=args.init),
+            "plain": plain_update(cfg, args.stage, args.images, args.init)}
     for update in runs.values():  # warm-up
         for _ in range(3):
             update()
@@ -56,7 +59,7 @@ def main() -> None:
     print(json.dumps({
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "horizon": cfg.horizon, "rollouts": cfg.rollouts,
         "batch_size": cfg.batch_size, "threads": torch.get_num_threads(), "policy_trains": cfg.policy_trains, "compile": cfg.compile,
-        "images": args.images, "updates": args.updates, "clock": args.clock, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "images": args.images, "init": args.init or None, "updates": args.updates, "clock": args.clock, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "maic_ms_median": round(med["maic"], 2), "plain_ms_median": round(med["plain"], 2),
         "maic_ms_p20": round(p20["maic"], 2), "plain_ms_p20": round(p20["plain"], 2),
         "speedup_over_plain_median": round(med["plain"] / med["maic"], 3),

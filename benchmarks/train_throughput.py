@@ -40,6 +40,7 @@ from learner.distributed import SINGLE, Group, from_environment
 from learner.launch import launch
 from learner.train import make_optimizer, prepare
 from agents.data import ImageSet, load_configured
+from agents.net import AgentNet
 
 OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_size", "layout", "hidden", "message",
            "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir", "gradient_sum", "compile")
@@ -98,12 +99,31 @@ def image_set(kind: str, count: int, gen: torch.Generator, cfg=None) -> ImageSet
     return ImageSet(full.images[pick], full.labels[pick], full.classes, "mnist")
 
 
-def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random"):
-    """maic's own update (learner/train.py's operations) on this process's share of a batch."""
+def trained_net(path: str) -> AgentNet:
+    """The network of checkpoint `path` (--init): a stage 2 that starts from a trained policy, whose rollouts of one
+    image seldom part (learner/branches.py), is what most of a recipe's stage 2 looks like."""
+    from learner.checkpoint import load_model
+
+    return load_model(path)[0]
+
+
+def plain_state(net: AgentNet) -> dict[str, torch.Tensor]:
+    """maic's weights in plain_reference.PlainAgent's layout (nn.LSTMCell for the two cells)."""
+    cells = ("belief", "decision")
+    state = {k: v.clone() for k, v in net.state_dict().items() if k.split(".")[0] not in cells}
+    state.update({f"{name}.{k}": v for name in cells for k, v in getattr(net, name).lstm_cell_state().items()})
+    return state
+
+
+def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random", init: str = ""):
+    """maic's own update (learner/train.py's operations) on this process's share of a batch; `init`: start from the
+    weights of that checkpoint instead of fresh ones."""
     gen = torch.Generator().manual_seed(0)
     fake = image_set(images, cfg.batch_size * 4, gen, cfg)
     run = prepare(cfg, fake, fake)
     net, wcfg = run.net, cfg.world_config()
+    if init:
+        net.load_state_dict(trained_net(init).state_dict())
     opt = make_optimizer(net, stage, cfg)
     trained = [p for p in net.parameters() if p.requires_grad]
     policy = "uniform" if stage == 1 else "sample"
@@ -132,13 +152,18 @@ def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random"):
     return update
 
 
-def plain_update(cfg, stage: int, images: str = "random"):
-    """benchmarks/plain_reference.py's update, same sizes and batch."""
+def plain_update(cfg, stage: int, images: str = "random", init: str = ""):
+    """benchmarks/plain_reference.py's update, same sizes and batch (and `init`'s weights, as maic_update)."""
     import plain_reference as plain
 
     gen = torch.Generator().manual_seed(0)
     net, opt = plain.make(cfg.window, stage, cfg.lr, cfg.policy_trains, hidden=cfg.hidden, message=cfg.message,
                           conv1=cfg.conv1, conv2=cfg.conv2)
+    if init:
+        state = plain_state(trained_net(init))
+        with torch.no_grad():
+            for name, value in net.state_dict().items():  # in place: the optimizer holds these parameters
+                value.copy_(state[name])
     batch = image_set(images, cfg.batch_size, gen, cfg)
     images, labels = batch.images, batch.labels
     mix = cfg.load_graph().mix_matrix()  # the run's graph, as maic's update uses

@@ -11,6 +11,12 @@ episode run step by step. So:
           its backward a hand-written backpropagation through time whose weight gradients are one
           matmul each over all steps), and the policy on all T−1 steps' rows in one batch.
 
+Both passes run one row per agent of each group of episodes that have not parted (learner/branches.py:
+an image's rollouts that have stood at the same poses so far hold the same state), so the records are
+flat (rows of all steps, ·) and the backpropagation through time follows a tree: where a group split,
+its parts' gradients add into the row they continued. With a trained policy that is a quarter of the
+rows at N_r = 4.
+
 No graph is recorded step by step, and nothing that cannot train is differentiated. The result
 is rollout(policy="sample")'s: the same episodes, log p and q, and the same gradients
 (tests/test_sampled.py checks them against the per-step autograd path).
@@ -18,12 +24,12 @@ is rollout(policy="sample")'s: the same episodes, log p and q, and the same grad
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from agents import step as agent_step
 from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet, GatedCell
+from learner.branches import Branches
 
 def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> bool:
     """Whether learner.rollout.rollout takes this path: sampled moves, a gradient wanted, and only the
@@ -66,41 +72,93 @@ def backward_factors(gates: torch.Tensor, c_prev: torch.Tensor, tc: torch.Tensor
     torch.addcmul(o, o * tc, tc, value=-1, out=o_dtc)
 
 
+class Steps:
+    """Where each decision step's rows lie in pass A's flat records, and how they hang together: step t's
+    rows are `offset[t]:offset[t] + count[t]` (its groups' rows, learner/branches.py), `parents[t]` the
+    local row at step t − 1 that each row continues (None: the same rows), `previous` the flat row of
+    each later step's row at the step before, and `rows` (steps, episode rows) the flat row that each
+    episode row reads at each step (None: the flat rows are the episodes' own, step after step)."""
+
+    def __init__(self) -> None:
+        self.offset: list[int] = []
+        self.count: list[int] = []
+        self.parents: list[torch.Tensor | None] = []
+        self.rows: torch.Tensor | None = None
+        self.previous: torch.Tensor | None = None
+
+    @property
+    def total(self) -> int:
+        return self.offset[-1] + self.count[-1] if self.offset else 0
+
+    def add(self, count: int, parents: torch.Tensor | None) -> slice:
+        start = self.total
+        self.offset.append(start)
+        self.count.append(count)
+        self.parents.append(parents)
+        return slice(start, start + count)
+
+    def finish(self, episode_rows: list[torch.Tensor | None], episodes: int, device: torch.device) -> None:
+        """Index the episodes' rows and each row's predecessor, once the steps are known."""
+        if any(r is not None for r in episode_rows) or len(set(self.count)) > 1:
+            own = torch.arange(episodes, device=device)
+            self.rows = torch.stack([o + (own if r is None else r) for o, r in zip(self.offset, episode_rows)])
+        if any(p is not None for p in self.parents[1:]):
+            self.previous = torch.cat([self.offset[t - 1] + (torch.arange(self.count[t], device=device) if p is None else p)
+                                       for t, p in enumerate(self.parents) if t > 0])
+
+
 class _DecisionChain(torch.autograd.Function):
-    """The decision LSTM's outputs hd (T', rows, n) over inputs known after pass A, as one node.
+    """The decision LSTM's outputs hd (rows of all T' steps, n) over inputs known after pass A, as one node.
 
     forward returns pass A's recorded hd; backward runs BPTT with the factors pass A recorded
-    (backward_factors; the forget gate f from the activated gates), then each weight's gradient is
-    one matmul over all T' steps. The [b, λ] input of step t's rows is row slot[t] of `b_lam`
-    (one row per distinct window)."""
+    (backward_factors; the forget gate f from the activated gates) along the steps' rows, which form a
+    tree where groups of episodes parted (`steps`: Steps; a part's gradient is added into the row it
+    continued), then each weight's gradient is one matmul over all rows. The [b, λ] input of a row is
+    row `slot` of `b_lam` (one row per distinct window)."""
 
     @staticmethod
-    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, slot, dbar, gates, right, o_dtc, hd):
+    def forward(ctx, percept_weight, recurrent_weight, bias, b_lam, slot, dbar, gates, right, o_dtc, hd, steps):
         ctx.save_for_backward(recurrent_weight, b_lam, slot, dbar, gates, right, o_dtc, hd)
+        ctx.steps = steps
         return hd.clone()
 
     @staticmethod
     def backward(ctx, d_hd):
         recurrent_weight, b_lam, slot, dbar, gates, right, o_dtc, hd = ctx.saved_tensors
-        steps, rows, n = hd.shape
+        steps: Steps = ctx.steps
+        n = hd.shape[1]
         w_h = recurrent_weight[:, n:]  # acts on the previous hd
-        f = gates[..., n:2 * n]
+        f = gates[:, n:2 * n]
         d_gates = torch.empty_like(gates)
-        dh = d_hd[-1]
-        dc = dh * o_dtc[-1]
-        for t in reversed(range(steps)):
-            if t < steps - 1:
-                dh = torch.addmm(d_hd[t], d_gates[t + 1], w_h)
-                dc = torch.addcmul(dc * f[t + 1], dh, o_dtc[t])
-            dg = d_gates[t]
-            torch.mul(right[t].view(rows, 4, n), dc[:, None], out=dg.view(rows, 4, n))
-            torch.mul(right[t][:, 2 * n:3 * n], dh, out=dg[:, 2 * n:3 * n])
-        flat = d_gates.view(steps * rows, 4 * n)
-        per_window = flat.new_zeros(len(b_lam), 4 * n).index_add_(0, slot.reshape(-1), flat)
+        dh = dc = None
+        for t in reversed(range(len(steps.count))):
+            here = slice(steps.offset[t], steps.offset[t] + steps.count[t])
+            if dh is None:
+                dh = d_hd[here]
+                dc = dh * o_dtc[here]
+            else:
+                later = slice(steps.offset[t + 1], steps.offset[t + 1] + steps.count[t + 1])
+                parents = steps.parents[t + 1]
+                if parents is None:
+                    dh = torch.addmm(d_hd[here], d_gates[later], w_h)
+                    dc = torch.addcmul(dc * f[later], dh, o_dtc[here])
+                else:  # the parts' gradients add into the rows they continued
+                    dh = d_hd[here].index_add(0, parents, d_gates[later] @ w_h)
+                    dc = dc.new_zeros(steps.count[t], n).index_add_(0, parents, dc * f[later]).addcmul_(dh, o_dtc[here])
+            rows = steps.count[t]
+            dg = d_gates[here]
+            torch.mul(right[here].view(rows, 4, n), dc[:, None], out=dg.view(rows, 4, n))
+            torch.mul(right[here][:, 2 * n:3 * n], dh, out=dg[:, 2 * n:3 * n])
+        per_window = d_gates.new_zeros(len(b_lam), 4 * n).index_add_(0, slot, d_gates)
         d_percept = per_window.t() @ b_lam
-        d_h = d_gates[1:].reshape(-1, 4 * n).t() @ hd[:-1].reshape(-1, n) if steps > 1 else torch.zeros_like(w_h)
-        d_recurrent = torch.cat([flat.t() @ dbar.view(steps * rows, n), d_h], dim=1)
-        return d_percept, d_recurrent, flat.sum(0), None, None, None, None, None, None, None
+        first = steps.count[0]
+        if len(steps.count) < 2:
+            d_h = torch.zeros_like(w_h)
+        else:  # each later row's input is the hd of the row it continued
+            before = hd[: len(hd) - steps.count[-1]] if steps.previous is None else hd.index_select(0, steps.previous)
+            d_h = d_gates[first:].t() @ before
+        d_recurrent = torch.cat([d_gates.t() @ dbar, d_h], dim=1)
+        return d_percept, d_recurrent, d_gates.sum(0), None, None, None, None, None, None, None, None
 
 
 def mixer(mix: torch.Tensor):
@@ -186,74 +244,72 @@ def pass_a(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch
            generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None,
            recorded: torch.Tensor | None = None):
     """Pass A: the sampled episodes without autograd (taking the `recorded` moves where given, as the
-    swarm's learner does: agents/step.sample_move). (q (B, R, N, M), actions (T−1, rows), poses
-    (T, B, R, N, 2), what the decision chain's backward needs: a dict of (T−1, rows, ·) records and
-    the Percepts)."""
+    swarm's learner does: agents/step.sample_move), one row per agent of each group of episodes that
+    have not parted (learner/branches.py). (q (B, R, N, M), actions (T−1, rows), poses (T, B, R, N, 2),
+    what the decision chain's backward needs: a dict of flat records (rows of all decision steps, ·),
+    their Steps, and the Percepts)."""
     # long because: the step loop and what it records for pass B read best in one piece
     B, R, N, _ = poses0.shape
     T, f = cfg.horizon, cfg.window
-    rows, G, n = B * R * N, B * R, net.cfg.hidden
+    rows, E, n = B * R * N, B * R, net.cfg.hidden
     device = images.device
-    # step 0 of rollouts that start alike (same window, zero state and inbox) is computed once per image
-    shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))
     steps = max(T - 1, 0)  # decision steps: the last observation is not followed by a move
-    rec = {k: torch.empty(steps, rows, w, device=device)
+    rec = {k: torch.empty(steps * rows, w, device=device)
            for k, w in (("dbar", n), ("gates", 4 * n), ("right", 4 * n), ("o_dtc", n), ("hd", n))}
-    rec["slot"] = torch.empty(steps, rows, dtype=torch.long, device=device)
+    rec["slot"] = torch.empty(steps * rows, dtype=torch.long, device=device)
+    layout, episode_rows = Steps(), []
     with torch.no_grad():
         perceive = Percepts(net, images, f, cfg.move, T * rows)
         offset = torch.arange(B, device=device).repeat_interleave(R * N) * perceive.positions  # image · P per row
         position = perceive.position(poses0.reshape(rows, 2))
         positions, taken = [position], []
-        h = c = hd = cd = torch.zeros(rows, n, device=device)
-        inbox = agent_step.zero_inbox(G, N, net.cfg.message, device)
+        groups = Branches(torch.arange(B, device=device).repeat_interleave(R), position.view(E, N), perceive.positions)
+        h = c = hd = cd = torch.zeros(groups.rows, n, device=device)
+        inbox = agent_step.zero_inbox(groups.count, N, net.cfg.message, device)
         mix_messages = mixer(mix)
         for t in range(T):
             last = t == T - 1
-            if t == 0 and shared:
-                first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
-                slot = perceive(offset[first] + position[first])
-                dbar = mix_messages(net, inbox[::R])
-                zero = h[: B * N]
-                h, c, _, _ = fused_cell(net.belief, perceive.pre[0][slot], dbar, zero, zero)
-                step0 = fused_cell(net.decision, perceive.pre[1][slot], dbar, zero, zero) if not last else None
-                if step0 is not None:
-                    right, o_dtc = torch.empty_like(step0[2]), torch.empty_like(zero)
-                    backward_factors(step0[2], zero, step0[3], right, o_dtc)
-
-                def widen(x, into=None):  # (B·N, ·) -> (rows, ·): the R rollouts of each image
-                    wide = x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1])
-                    return wide.reshape(rows, -1) if into is None else into.view(B, R, N, -1).copy_(wide).view(rows, -1)
-
-                h, c = widen(h), widen(c)
-                if step0 is not None:
-                    hd, cd = widen(step0[0], rec["hd"][0]), widen(step0[1])
-                    for x, k in ((step0[2], "gates"), (right, "right"), (o_dtc, "o_dtc"), (dbar, "dbar")):
-                        widen(x, rec[k][0])
-                    rec["slot"][0] = widen(slot[:, None]).view(rows)
-            else:
-                slot = perceive(offset + position)
-                dbar = mix_messages(net, inbox)
-                h, c, _, _ = fused_cell(net.belief, perceive.pre[0].index_select(0, slot), dbar, h, c)
-                if not last:
-                    rec["dbar"][t] = dbar
-                    torch.index_select(perceive.pre[1], 0, slot, out=rec["gates"][t])
-                    rec["slot"][t] = slot
-                    c_prev = cd
-                    hd, cd, gates, tc = fused_cell(net.decision, rec["gates"][t], dbar, hd, cd,
-                                                   out=(torch.empty_like(cd), torch.empty_like(cd), rec["hd"][t]))
-                    backward_factors(gates, c_prev, tc, rec["right"][t], rec["o_dtc"][t])
+            parents = None
+            if t > 0:
+                groups.advance(position.view(E, N))
+                parents = groups.parent_rows()
+                if parents is not None:  # split groups hand their state and inbox to their parts
+                    h, c, hd, cd = (x.index_select(0, parents) for x in (h, c, hd, cd))
+                    inbox = inbox.index_select(0, groups.parent)
+            at = groups.rep_rows()
+            slot = perceive((offset + position) if at is None else (offset + position).index_select(0, at))
+            dbar = mix_messages(net, inbox)
+            h, c, _, _ = fused_cell(net.belief, perceive.pre[0].index_select(0, slot), dbar, h, c)
             if last:
                 break
+            into = layout.add(groups.rows, parents)
+            rec["dbar"][into] = dbar
+            torch.index_select(perceive.pre[1], 0, slot, out=rec["gates"][into])
+            rec["slot"][into] = slot
+            c_prev = cd
+            hd, cd, gates, tc = fused_cell(net.decision, rec["gates"][into], dbar, hd, cd,
+                                           out=(torch.empty_like(c), torch.empty_like(c), rec["hd"][into]))
+            backward_factors(gates, c_prev, tc, rec["right"][into], rec["o_dtc"][into])
             if communicate:
-                inbox = net.message(h).view(G, N, -1)
-            a = recorded[t].reshape(rows) if recorded is not None else agent_step.sample_move(net.policy(hd), t, generator, noise, None)[0]
+                inbox = net.message(h).view(groups.count, N, -1)
+            spread = groups.episode_rows()
+            episode_rows.append(spread)
+            if recorded is not None:
+                a = recorded[t].reshape(rows)
+            else:
+                logits = net.policy(hd)
+                a = agent_step.sample_move(logits if spread is None else logits.index_select(0, spread), t, generator, noise, None)[0]
             position = perceive.next[position, a]
             positions.append(position)
             taken.append(a)
-        q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
+        spread = groups.episode_rows()
+        q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd))
+        q = (q if spread is None else q.index_select(0, spread)).view(B, R, N, -1)
+    layout.finish(episode_rows, rows, device)
+    used = layout.total
+    rec = {k: v[:used] for k, v in rec.items()}
     actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
-    return q, actions, perceive.pose(torch.stack(positions)).view(T, B, R, N, 2), rec, perceive
+    return q, actions, perceive.pose(torch.stack(positions)).view(T, B, R, N, 2), rec, layout, perceive
 
 
 def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torch.Tensor, cfg: WorldConfig,
@@ -262,12 +318,14 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
     """learner.rollout.rollout(policy="sample") for the paper's stage 2: (q, log p (B, R), actions, poses)."""
     B, R, N, _ = poses0.shape
     T, rows, n = cfg.horizon, B * R * N, net.cfg.hidden
-    q, actions, poses, rec, perceive = pass_a(net, images, poses0, mix, cfg, generator, communicate, noise, recorded)
+    q, actions, poses, rec, layout, perceive = pass_a(net, images, poses0, mix, cfg, generator, communicate, noise, recorded)
     log_prob = torch.zeros(rows, device=images.device)
     if len(actions):
         cell = net.decision
         hds = _DecisionChain.apply(cell.percept_weight, cell.recurrent_weight, cell.bias, perceive.b_lam, rec["slot"],
-                                   rec["dbar"], rec["gates"], rec["right"], rec["o_dtc"], rec["hd"])
-        logp = torch.log_softmax(net.policy(hds.view(-1, n)), dim=1).gather(1, actions.view(-1, 1))
-        log_prob = logp.view(T - 1, rows).sum(0)
+                                   rec["dbar"], rec["gates"], rec["right"], rec["o_dtc"], rec["hd"], layout)
+        logp_all = torch.log_softmax(net.policy(hds), dim=1)
+        if layout.rows is not None:  # each episode row reads its group's row
+            logp_all = logp_all.index_select(0, layout.rows.view(-1))
+        log_prob = logp_all.gather(1, actions.view(-1, 1)).view(T - 1, rows).sum(0)
     return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), poses

@@ -21,6 +21,8 @@ from agents import step as agent_step
 from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
+from agents.perception import gather_rows
+from learner.branches import Branches
 from learner.sampled import mixer
 
 PERCEIVING = ("features", "pose")  # with the cells' percept weights and biases: what agents/step.perceive uses
@@ -121,51 +123,53 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
             generator: torch.Generator | None = None, communicate: bool = True, noise: torch.Tensor | None = None,
             recorded: torch.Tensor | None = None):
     """learner.rollout.rollout(policy="sample") where perception trains: (q, log p (B, R), actions, poses);
-    `recorded` moves (T−1, B, R, N) are taken instead of drawn (agents/step.sample_move)."""
-    # long because: one step loop, the shared first step beside the others, as learner/rollout.py's _time_loop
+    `recorded` moves (T−1, B, R, N) are taken instead of drawn (agents/step.sample_move). Episodes that have
+    not parted are stepped once (learner/branches.py): a group's rows are gathered into its parts' when it
+    splits and into its episodes' for their moves and predictions, so autograd adds up their gradients."""
+    # long because: one step loop, as learner/rollout.py's _time_loop
     B, R, N, _ = poses0.shape
     T, f = cfg.horizon, cfg.window
     _, _, H, W = images.shape
-    rows, G, n = B * R * N, B * R, net.cfg.hidden
+    rows, E, n = B * R * N, B * R, net.cfg.hidden
     device = images.device
     image_index = torch.arange(B, device=device).repeat_interleave(R * N)
     pose = poses0.reshape(rows, 2)
-    shared = R > 1 and torch.equal(poses0, poses0[:, :1].expand_as(poses0))  # step 0 alike for the R rollouts
     percepts, mixing = LazyPercepts(net, images, f, T * rows), mixer(mix)
-    h = c = hd = cd = torch.zeros(rows, n, device=device)
-    inbox = agent_step.zero_inbox(G, N, net.cfg.message, device)
+
+    def position(p: torch.Tensor) -> torch.Tensor:
+        return (p[:, 0] * W + p[:, 1]).view(E, N)
+
+    groups = Branches(torch.arange(B, device=device).repeat_interleave(R), position(pose), H * W)
+    h = c = hd = cd = torch.zeros(groups.rows, n, device=device)
+    inbox = agent_step.zero_inbox(groups.count, N, net.cfg.message, device)
     log_prob, taken, seen = torch.zeros(rows, device=device), [], [pose]
     for t in range(T):
         last = t == T - 1
-        if t == 0 and shared:
-            first = torch.arange(B, device=device).repeat_interleave(N) * (R * N) + torch.arange(N, device=device).repeat(B)
-            pre_b, pre_d = percepts(image_index[first], pose[first])
-            dbar, zero = mixing(net, inbox[::R]), h[: B * N]
-            small = list(net.belief(pre_b, dbar, zero, zero))
-            if not last:
-                hd, cd = net.decision(pre_d, dbar, zero, zero)
-                small += [hd, cd, net.policy(hd)]
-            # the R rollouts of each image: expanded, so the backward sums their gradients
-            h, c, *rest = (x.view(B, 1, N, -1).expand(B, R, N, x.shape[-1]).reshape(rows, -1) for x in small)
-            if not last:
-                hd, cd, logits = rest
-        else:
-            pre_b, pre_d = percepts(image_index, pose)
-            dbar = mixing(net, inbox)
-            h, c = net.belief(pre_b, dbar, h, c)
-            if not last:
-                hd, cd = net.decision(pre_d, dbar, hd, cd)
-                logits = net.policy(hd)
+        if t > 0:
+            groups.advance(position(pose))
+            parents = groups.parent_rows()
+            if parents is not None:  # split groups hand their state and inbox to their parts
+                h, c, hd, cd = (gather_rows(x, parents) for x in (h, c, hd, cd))
+                inbox = gather_rows(inbox.flatten(1), groups.parent).view(groups.count, N, -1)
+        at = groups.rep_rows()
+        pre_b, pre_d = percepts(image_index, pose) if at is None else percepts(image_index[at], pose[at])
+        dbar = mixing(net, inbox)
+        h, c = net.belief(pre_b, dbar, h, c)
         if last:
             break
+        hd, cd = net.decision(pre_d, dbar, hd, cd)
+        logits = net.policy(hd)
         if communicate:
-            inbox = net.message(h).view(G, N, -1)
-        a, logp = agent_step.sample_move(logits, t, generator, noise, recorded)
+            inbox = net.message(h).view(groups.count, N, -1)
+        spread = groups.episode_rows()
+        a, logp = agent_step.sample_move(logits if spread is None else gather_rows(logits, spread), t, generator, noise, recorded)
         log_prob = log_prob + logp
         pose = world.move(pose, a, cfg.move, H, W, f)
         seen.append(pose)
         taken.append(a)
-    q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd)).view(B, R, N, -1)
+    spread = groups.episode_rows()
+    q = agent_step.predict(net, agent_step.AgentState(h, c, hd, cd))
+    q = (q if spread is None else gather_rows(q, spread)).view(B, R, N, -1)
     percepts.anchor = None  # the gathers hold it; the table must not (a cycle through autograd's graph)
     actions = torch.stack(taken) if taken else torch.zeros(0, rows, dtype=torch.long, device=device)
     return q, log_prob.view(B, R, N).sum(2), actions.view(T - 1, B, R, N), torch.stack(seen).view(T, B, R, N, 2)

@@ -86,6 +86,24 @@ def test_gated_cell_equals_lstm_cell(n):
     assert torch.allclose(got_c, want_c, atol=1e-6, rtol=0)
 
 
+def test_lstm_cell_state_is_load_lstm_cells_inverse():
+    """GatedCell -> nn.LSTMCell (the plain yardstick's cell, benchmarks --init) computes the same update."""
+    torch.manual_seed(2)
+    n, rows = 6, 4
+    cell = GatedCell(n)
+    with torch.no_grad():
+        cell.bias.normal_()  # PyTorch's initialisation leaves no sign of a gate order mixed up in the bias
+    ref = torch.nn.LSTMCell(3 * n, n)
+    ref.load_state_dict(cell.lstm_cell_state())
+    b, dbar, lam, h, c = (torch.randn(rows, n) for _ in range(5))
+    got_h, got_c = cell(F.linear(torch.cat([b, lam], dim=1), cell.percept_weight, cell.bias), dbar, h, c)
+    want_h, want_c = ref(torch.cat([b, dbar, lam], dim=1), (h, c))
+    assert torch.allclose(got_h, want_h, atol=1e-6, rtol=0) and torch.allclose(got_c, want_c, atol=1e-6, rtol=0)
+    back = GatedCell(n)
+    back.load_lstm_cell(ref)
+    assert all(torch.allclose(a, b, atol=1e-7) for a, b in zip(back.state_dict().values(), cell.state_dict().values()))
+
+
 @pytest.mark.parametrize("uses", ["h", "c", "both"])
 def test_gated_cell_gradients_equal_lstm_cells(uses):
     """GatedCell's split weights and gate order give nn.LSTMCell's gradients, for every input and weight,

@@ -181,3 +181,81 @@ def test_policy_trains_all_backward_twice_and_frees_its_tables(monkeypatch):
     del ro, loss
     gc.collect()
     assert made[0]() is None
+
+
+def _distinct_histories(poses: torch.Tensor, t: int) -> int:
+    """Episodes whose agents' poses up to step t differ, counted per image (poses (T, B, R, N, 2))."""
+    hist = poses[: t + 1].permute(1, 2, 0, 3, 4).flatten(2)
+    return sum(len(torch.unique(hist[b], dim=0)) for b in range(hist.shape[0]))
+
+
+@pytest.mark.parametrize("trains", ["decision", "all"])
+@pytest.mark.parametrize("graph,N,recorded", [("complete", 2, False), ("directed-ring", 3, False), ("complete", 2, True)])
+def test_episodes_that_have_not_parted_step_once_with_the_per_step_paths_values(trains, graph, N, recorded):
+    """A confident policy keeps an image's rollouts together for a while (learner/branches.py): the groups'
+    rows give the per-step path's episodes, q, log p, loss and gradients, while they hold together, split and
+    part (checked: the histories below are neither all alike nor all apart)."""
+    net = _net(2)
+    if trains == "all":
+        net.requires_grad_(True)
+    with torch.no_grad():  # π ≈ (0.9, 0.05, 0.03, 0.03) for every input: rollouts part now and then
+        net.policy[-1].weight.mul_(0.01)
+        net.policy[-1].bias.copy_(torch.tensor([3.5, 0.5, 0.0, 0.0]))
+    g = torch.Generator().manual_seed(7)
+    B, R, T = 3, 5, 6
+    images, labels = torch.rand(B, MODEL.channels, H, W, generator=g), torch.randint(0, 6, (B,), generator=g)
+    poses0 = world.initial_poses("inner", B * R, N, H, W, 4, g).view(B, R, N, 2)
+    cfg = WorldConfig(window=4, stride=2, horizon=T, layout="inner")
+    if recorded:  # the swarm's learner: moves given; rollouts 0-2 of each image alike, 3 and 4 their own
+        moves = torch.randint(0, 4, (T - 1, B, 1, N), generator=g).expand(T - 1, B, 3, N)
+        draw = dict(actions=torch.cat([moves, torch.randint(0, 4, (T - 1, B, 2, N), generator=g)], dim=2))
+    else:
+        draw = dict(noise=torch.rand(T - 1, B, R, N, generator=g))
+    modules = DECISION_MODULES if trains == "decision" else PERCEPTION_MODULES + DECISION_MODULES
+    (fast_loss, fast_grads, fast), (slow_loss, slow_grads, slow) = _both(
+        net, images, labels, poses0, load_graph(graph, N).mix_matrix(), cfg, modules, **draw)
+    assert torch.equal(fast.actions, slow.actions) and torch.equal(fast.poses, slow.poses)
+    # split after the first move, but stepped as groups there (at most 3/4 of the episodes apart) and never all apart
+    assert B < _distinct_histories(fast.poses, 1) <= B * R * 3 // 4 and _distinct_histories(fast.poses, T - 1) < B * R
+    assert torch.allclose(fast.q, slow.q, atol=1e-5, rtol=1e-5)
+    assert torch.allclose(fast.log_prob, slow.log_prob, atol=1e-5, rtol=1e-5)
+    assert torch.allclose(fast_loss, slow_loss, atol=1e-6, rtol=1e-5)
+    for a, b in zip(fast_grads, slow_grads):
+        assert close(a, b)
+    assert all(gr.abs().sum() > 0 for gr in fast_grads[-4:])  # the decision cell's and policy's: not vacuous
+
+
+def test_branches_group_episodes_by_image_and_poses_so_far():
+    from learner.branches import Branches
+
+    image = torch.tensor([0, 0, 0, 1, 1, 1])
+    start = torch.tensor([[3, 4], [3, 4], [3, 4], [3, 4], [3, 4], [5, 4]])  # (episodes, agents): position indices
+    groups = Branches(image, start, positions=10)
+    assert groups.count == 3 and groups.rows == 6 and groups.parent is None
+    assert groups.member.tolist() == [0, 0, 0, 1, 1, 2]
+    assert groups.rep_rows().view(-1, 2)[:, 0].tolist() in ([0, 6, 10], [2, 8, 10], [0, 8, 10], [2, 6, 10], [4, 8, 10])
+    assert torch.equal(groups.episode_rows().view(6, 2)[:, 0], groups.member * 2)
+    groups.advance(torch.tensor([[3, 5], [3, 5], [3, 6], [3, 4], [3, 4], [5, 5]]))  # episode 2 parts from 0 and 1
+    assert groups.count == 4 and groups.parent.tolist() == [0, 0, 1, 2]
+    assert groups.parent_rows().tolist() == [0, 1, 0, 1, 2, 3, 4, 5]
+    assert groups.member.tolist() == [0, 0, 1, 2, 2, 3]
+    groups.advance(torch.tensor([[3, 5], [3, 5], [3, 6], [3, 4], [3, 4], [5, 5]]))  # nobody moved apart: same groups
+    assert groups.count == 4 and groups.parent is None and groups.parent_rows() is None
+    groups.advance(torch.tensor([[1, 5], [3, 5], [3, 6], [3, 4], [7, 4], [5, 5]]))  # all apart: the episodes, in order
+    assert groups.parted and groups.count == 6 and groups.parent.tolist() == [0, 0, 1, 2, 2, 3]
+    assert groups.member.tolist() == list(range(6)) and groups.episode_rows() is None and groups.rep_rows() is None
+    groups.advance(torch.zeros(6, 2, dtype=torch.long))  # parted episodes never merge again: their histories differ
+    assert groups.count == 6 and groups.parent is None
+    few = Branches(torch.zeros(8, dtype=torch.long), torch.arange(8).clamp_max(6)[:, None], positions=10)
+    assert few.parted and few.count == 8 and few.episode_rows() is None  # 7 groups of 8: each episode its own
+
+
+def test_branches_keys_do_not_overflow_with_many_agents_and_positions():
+    from learner.branches import Branches
+
+    g = torch.Generator().manual_seed(0)
+    image = torch.arange(40).repeat_interleave(2)
+    start = torch.randint(0, 1 << 20, (40, 6), generator=g).repeat_interleave(2, dim=0)  # (1<<20)^6 overflows int64
+    start[1::4, 5] += 1  # every other image: its two episodes part
+    groups = Branches(image, start, positions=(1 << 20) + 1)
+    assert groups.count == 60 and torch.equal(groups.member[0::4], groups.member[1::4] - 1)
