@@ -317,7 +317,7 @@ def rollout(net: AgentNet, images: torch.Tensor, poses0: torch.Tensor, mix: torc
             recorded: torch.Tensor | None = None):
     """learner.rollout.rollout(policy="sample") for the paper's stage 2: (q, log p (B, R), actions, poses)."""
     B, R, N, _ = poses0.shape
-    T, rows, n = cfg.horizon, B * R * N, net.cfg.hidden
+    T, rows = cfg.horizon, B * R * N
     q, actions, poses, rec, layout, perceive = pass_a(net, images, poses0, mix, cfg, generator, communicate, noise, recorded)
     log_prob = torch.zeros(rows, device=images.device)
     if len(actions):
