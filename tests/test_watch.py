@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+import json
 import os
 import subprocess
 import sys
@@ -17,9 +18,10 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from bus import keys, wire
-from bus.session import BusConfig, close_session, free_port, open_session
+from bus.session import BusConfig, close_session, free_port, zenoh_config
 
 pytest.importorskip("aiohttp", reason="maic watch needs aiohttp (pip install 'maic[watch]')")
 from support import cdp  # noqa: E402 - after the skip: it drives Chromium with aiohttp
@@ -41,7 +43,11 @@ class Traces:
         self.lock = threading.Lock()
         self.poses: dict[tuple[int, int, int], list] = {}  # (batch, agent, step) -> poses of the traced rows
         self.drops = wire.Drops("test")
-        self.session = open_session(BusConfig(hub=hub))
+        # it opens before the swarm's hub is up: Zenoh retries the endpoint after 1, 2, 4, 4 … s by default, which
+        # could be after the first swarm's last batch; retried every 50-200 ms it hears that swarm from its start
+        conf = zenoh_config(BusConfig(hub=hub))
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}))
+        self.session = zenoh.open(conf)
         self.sub = self.session.declare_subscriber(keys.agent_all(RUN, "trace"),
                                                    wire.listener("trace", RUN, self.drops, self._on, keys.sender_of))
 
@@ -53,14 +59,11 @@ class Traces:
         with self.lock:
             self.poses.clear()
 
-    def of(self, batch: int, agent: int, horizon: int) -> list | None:
-        """[row][step] = [y, x], as the page keeps them; None if this subscriber missed a step (a trace is
-        published with congestion control DROP: a slow subscriber, this busy test process, may lose some)."""
+    def of(self, batch: int, agent: int, horizon: int) -> dict[int, list]:
+        """{step: [row] = [y, x]} of the steps this subscriber received (a trace is published with congestion
+        control DROP: a slow subscriber, this busy test process, may lose some)."""
         with self.lock:
-            steps = [self.poses.get((batch, agent, t)) for t in range(horizon)]
-        if any(s is None for s in steps):
-            return None
-        return [[steps[t][r] for t in range(horizon)] for r in range(len(steps[0]))]
+            return {t: self.poses[(batch, agent, t)] for t in range(horizon) if (batch, agent, t) in self.poses}
 
 
 def eval_args(hub: str, graph: Path, *extra: str) -> tuple[str, ...]:
@@ -89,20 +92,22 @@ async def drawn_episode(page, after: float) -> dict:
 
 
 def check_against_bus(shown: dict, traces: Traces) -> None:
-    """Every agent's drawn path is the one on the bus, for each agent whose whole trace this test received (at
-    least one: traces are dropped under congestion, so a busy test process may miss some, and the last ones
-    may reach this process's subscriber after the page has drawn them: it waits up to 10 s for them)."""
+    """Every agent's drawn path is the one on the bus at every step this test received (at least one: traces
+    are dropped under congestion, so a busy test process may miss some, and the last ones may reach this
+    process's subscriber after the page has drawn them: it waits up to 10 s for all of them)."""
     assert set(shown["poses"]) == {"0", "1", "2"}
-    deadline = time.monotonic() + 10.0
+    horizon, deadline = shown["horizon"], time.monotonic() + 10.0
     while True:
-        on_bus = {a: traces.of(shown["batch"], int(a), shown["horizon"]) for a in shown["poses"]}
-        if all(v is not None for v in on_bus.values()) or time.monotonic() > deadline:
+        on_bus = {a: traces.of(shown["batch"], int(a), horizon) for a in shown["poses"]}
+        if all(len(v) == horizon for v in on_bus.values()) or time.monotonic() > deadline:
             break
         time.sleep(0.1)
-    compared = [a for a, v in on_bus.items() if v is not None]
-    for agent in compared:
-        assert shown["poses"][agent] == on_bus[agent], f"agent {agent}, batch {shown['batch']}"
-    assert compared, f"this test received no agent's whole trace of batch {shown['batch']} within 10 s"
+    compared = 0
+    for agent, steps in on_bus.items():
+        for t, poses in steps.items():
+            assert [row[t] for row in shown["poses"][agent]] == poses, f"agent {agent}, batch {shown['batch']}, step {t}"
+            compared += 1
+    assert compared, f"this test received no trace of batch {shown['batch']} within 10 s"
     assert sorted(map(tuple, shown["edges"])) == sorted(EDGES)
 
 
