@@ -16,6 +16,7 @@ import torch
 
 from agents import step as agent_step
 from agents import world
+from agents.alike import Alike
 from agents.net import AgentNet
 from agents.draws import agent_draws
 from agents.perception import perceive_each, perceive_rows
@@ -64,7 +65,9 @@ def run_episodes(
     image_index = torch.arange(B).repeat_interleave(R)
     pose = poses0[:, :, agent].reshape(G, 2)
 
-    state = agent_step.initial_state(G, net.cfg.hidden)
+    # a sampled or greedy policy's alike rollouts of an image, stepped once (agents/alike.py); random walks part at once
+    alike = Alike(image_index * (H * W) + pose[:, 0] * W + pose[:, 1]) if decide and R > 1 else None
+    state = agent_step.initial_state(G if alike is None else alike.count, net.cfg.hidden)
     inbox = agent_step.zero_inbox(G, K, net.cfg.message)
     log_prob = torch.zeros(G)
     poses, taken = [pose], []
@@ -84,26 +87,33 @@ def run_episodes(
             inbox = receive(t - 1)
             waited += time.perf_counter() - w0
         last = t == T - 1  # as in learner/rollout.py: no decision and no message after the last observation
-        out = agent_step.step(net, state, percept, inbox, mix, decide=decide and not last, send=communicate and not last)
+        if alike is not None and t > 0:
+            alike.advance(pose[:, 0] * W + pose[:, 1], inbox if communicate else None)
+            state = agent_step.AgentState(*map(alike.continued, state))
+        rows = (lambda x: x) if alike is None else alike.groups_of
+        out = agent_step.step(net, state, rows(percept), rows(inbox), mix, decide=decide and not last,
+                              send=communicate and not last)
         state = out.state
+        each = (lambda x: x) if alike is None else alike.episodes_of  # group rows -> every episode's
         if last:
             if trace is not None:
-                trace(t, pose, None, state)
+                trace(t, pose, None, agent_step.AgentState(*map(each, state)))
             break
         if communicate:
-            send(t, out.message)
+            send(t, each(out.message))
         if decide:
-            a, logp = agent_step.choose(out.logits, policy, None, None, draws[t] if draws is not None else None)
+            a, logp = agent_step.choose(each(out.logits), policy, None, None, draws[t] if draws is not None else None)
             if record:
                 log_prob = log_prob + logp
         else:
             a = draws[t]
         taken.append(a)
         if trace is not None:
-            trace(t, pose, a, state)
+            trace(t, pose, a, agent_step.AgentState(*map(each, state)))
         pose = world.move(pose, a, stride, H, W, f)
         poses.append(pose)
         # the next observation depends only on the pose: perceive it while the messages travel
         percept = perceive(pose)
     actions = torch.stack(taken) if taken else torch.zeros(0, G, dtype=torch.long)
-    return Trajectory(agent_step.predict(net, state), torch.stack(poses), actions, log_prob, waited)
+    q = agent_step.predict(net, state)
+    return Trajectory(q if alike is None else alike.episodes_of(q), torch.stack(poses), actions, log_prob, waited)
