@@ -63,6 +63,12 @@ def config_file(cfg: BusConfig) -> str:
     return cfg.zenoh_config or os.environ.get("ZENOH_CONFIG", "")
 
 
+# a session that opens before its hub (`maic watch` started first, an agent on a host that is up sooner) dials it
+# again after 50, 100, 200, 400, 500, 500 … ms instead of Zenoh's 1, 2, 4, 4 … s, so it hears a swarm from within
+# half a second of its start (tests/test_watch.py opens its own subscriber before the swarm's hub)
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
+
+
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     """The session's config: the JSON5 file if one is named, else the loopback default."""
     path = config_file(cfg)
@@ -89,6 +95,8 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         listen.append(cfg.listen)
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps([] if cfg.serve_hub else [cfg.hub]))
+    if not cfg.serve_hub:
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     return conf
 
 

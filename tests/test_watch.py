@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import io
-import json
 import os
 import subprocess
 import sys
@@ -18,10 +17,9 @@ import time
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from bus import keys, wire
-from bus.session import BusConfig, close_session, free_port, zenoh_config
+from bus.session import BusConfig, close_session, free_port, open_session
 
 pytest.importorskip("aiohttp", reason="maic watch needs aiohttp (pip install 'maic[watch]')")
 from support import cdp  # noqa: E402 - after the skip: it drives Chromium with aiohttp
@@ -43,11 +41,9 @@ class Traces:
         self.lock = threading.Lock()
         self.poses: dict[tuple[int, int, int], list] = {}  # (batch, agent, step) -> poses of the traced rows
         self.drops = wire.Drops("test")
-        # it opens before the swarm's hub is up: Zenoh retries the endpoint after 1, 2, 4, 4 … s by default, which
-        # could be after the first swarm's last batch; retried every 50-200 ms it hears that swarm from its start
-        conf = zenoh_config(BusConfig(hub=hub))
-        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}))
-        self.session = zenoh.open(conf)
+        # it opens before the swarm's hub is up, and must hear the first swarm from its start: bus/session.py's
+        # CONNECT_RETRY (with Zenoh's default retry, 1, 2, 4 s, it first reached the hub after that swarm's end)
+        self.session = open_session(BusConfig(hub=hub))
         self.sub = self.session.declare_subscriber(keys.agent_all(RUN, "trace"),
                                                    wire.listener("trace", RUN, self.drops, self._on, keys.sender_of))
 
