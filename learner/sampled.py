@@ -31,6 +31,7 @@ from agents.config import WorldConfig
 from agents.net import AgentNet, GatedCell
 from learner.branches import Branches
 
+
 def applies(net: AgentNet, policy: str, trains: bool, record_messages: bool) -> bool:
     """Whether learner.rollout.rollout takes this path: sampled moves, a gradient wanted, and only the
     decision modules train (`trains`: agents/step.perception_trains)."""
