@@ -146,10 +146,9 @@ class _DecisionChain(torch.autograd.Function):
                 else:  # the parts' gradients add into the rows they continued
                     dh = d_hd[here].index_add(0, parents, d_gates[later] @ w_h)
                     dc = dc.new_zeros(steps.count[t], n).index_add_(0, parents, dc * f[later]).addcmul_(dh, o_dtc[here])
-            rows = steps.count[t]
-            dg = d_gates[here]
-            torch.mul(right[here].view(rows, 4, n), dc[:, None], out=dg.view(rows, 4, n))
-            torch.mul(right[here][:, 2 * n:3 * n], dh, out=dg[:, 2 * n:3 * n])
+            # one product over the four gates (i, f, o, g): a broadcast (rows, 4, n) product and a second one for o
+            # took 46 µs per (256, 256), this 25 (one thread, hot)
+            torch.mul(right[here], torch.cat([dc, dc, dh, dc], dim=1), out=d_gates[here])
         per_window = d_gates.new_zeros(len(b_lam), 4 * n).index_add_(0, slot, d_gates)
         d_percept = per_window.t() @ b_lam
         first = steps.count[0]
