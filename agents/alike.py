@@ -24,35 +24,44 @@ def _hash_rows(x: torch.Tensor) -> torch.Tensor:
 
 
 class Alike:
-    """Groups of G episodes (one agent's rows): `member[e]` is episode e's group, `rep[g]` an episode of
-    group g, `parent[g]` the group it continued at the previous step (None: the same groups). Once more
-    than 3/4 of the episodes are apart, each is its own group from then on (None: the identity)."""
+    """Groups of E episodes: `member[e]` is episode e's group, `rep[g]` an episode of group g, `parent[g]` the
+    group it continued at the previous step (None: the same groups). Groups are made from one int64 key per
+    episode that includes the episode's previous group. Once more than 3/4 of the episodes are apart (an
+    untrained policy's rollouts after one move), each is its own group from then on, the episodes in order
+    (None for rep and every index: the identity): a few alike episodes computed twice cost less than
+    regrouping every step. This is the grouping of an agent process (`advance`: its pose and inbox) and of
+    the trainer (learner/branches.py: every agent's pose)."""
 
     def __init__(self, key: torch.Tensor):
-        self.episodes = len(key)
-        self.parted = False
-        self.parent = None
+        self.episodes, self.parted, self.device = len(key), False, key.device
         self._group(key, None)
-        self.parent = None
 
     def _group(self, key: torch.Tensor, old: torch.Tensor | None) -> None:
+        """Regroup by `key` (exact: equal keys, alike episodes); `old` the groups before (None: the first)."""
         distinct, member = torch.unique(key, return_inverse=True)
-        count = len(distinct)
+        count, device = len(distinct), self.device
         if count * 4 > self.episodes * 3:
             self._part(old)
             return
-        parent = None if old is None else torch.empty(count, dtype=torch.long).scatter_(0, member, old)
-        self.parent = None if parent is None or torch.equal(parent, torch.arange(count)) else parent
+        parent = None if old is None else torch.empty(count, dtype=torch.long, device=device).scatter_(0, member, old)
+        self.parent = None if parent is None or torch.equal(parent, torch.arange(count, device=device)) else parent
         self.member, self.count = member, count
-        self.rep = torch.empty(count, dtype=torch.long).scatter_(0, member, torch.arange(self.episodes))
+        self.rep = torch.empty(count, dtype=torch.long, device=device).scatter_(0, member, torch.arange(self.episodes, device=device))
 
     def _part(self, old: torch.Tensor | None) -> None:
         self.parted, self.parent = True, old
-        self.member, self.count, self.rep = torch.arange(self.episodes), self.episodes, None
+        self.member, self.count, self.rep = torch.arange(self.episodes, device=self.device), self.episodes, None
+
+    def regroup(self, key: torch.Tensor) -> None:
+        """Regroup at a new step by an exact key that includes each episode's current group."""
+        if self.parted:
+            self.parent = None
+            return
+        self._group(key, self.member)
 
     def advance(self, position: torch.Tensor, inbox: torch.Tensor | None) -> None:
-        """Regroup at a new step: position (G,) this agent's pose index now, inbox (G, K, n_m) the messages it
-        reads at this step (None without messages)."""
+        """An agent process's regrouping at a new step: position (G,) its pose index now, inbox (G, K, n_m) the
+        messages it reads at this step (None without messages)."""
         if self.parted:
             self.parent = None
             return
@@ -61,7 +70,8 @@ class Alike:
         if inbox is not None:
             key = key * 0x1E3779B97F4A7C15 + _hash_rows(inbox)  # int64 arithmetic wraps: a combined hash
         distinct, member = torch.unique(key, return_inverse=True)
-        rep = torch.empty(len(distinct), dtype=torch.long).scatter_(0, member, torch.arange(self.episodes))
+        rep = torch.empty(len(distinct), dtype=torch.long, device=self.device).scatter_(
+            0, member, torch.arange(self.episodes, device=self.device))
         first = rep[member]
         same = torch.equal(old[first], old) and torch.equal(position[first], position)
         if same and inbox is not None:

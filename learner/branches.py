@@ -17,52 +17,36 @@ from __future__ import annotations
 
 import torch
 
+from agents.alike import Alike
+
 _KEY_LIMIT = 1 << 62  # int64 keys stay below this before each multiplication by the number of positions
 
 
-class Branches:
-    """The groups of E episodes of N agents at the current step: `member[e]` is episode e's group.
-
-    Poses are position indices in [0, positions). `advance(position)` regroups after a move; then
-    `parent[g]` is the group at the previous step that group g came from (None: the groups did not
-    change). Once more than 3/4 of the episodes are groups of their own (an untrained policy's rollouts after
-    one move), every episode becomes its own group (a few alike episodes computed twice cost less than
-    regrouping every step): members are the episodes in order and stay so (None for every index below:
-    the identity)."""
+class Branches(Alike):
+    """The groups of E episodes of N agents at the current step (agents/alike.Alike's grouping, keyed by every
+    agent's pose): `member[e]` is episode e's group, `parent[g]` the group at the previous step that group g
+    came from (None: the groups did not change). Poses are position indices in [0, positions);
+    `advance(position)` regroups after a move. The row indices below are None where they are the identity."""
 
     def __init__(self, image: torch.Tensor, position: torch.Tensor, positions: int):
-        self.episodes, self.agents = position.shape
-        self.positions = positions
-        self.member, self.parent, self.count = image, None, int(image.max()) + 1 if len(image) else 0
-        self.parted = False
-        self._regroup(position, first=True)
+        self.agents, self.positions = position.shape[1], positions
+        super().__init__(self._key(image, int(image.max()) + 1 if len(image) else 0, position))
 
-    def _regroup(self, position: torch.Tensor, first: bool = False) -> None:
-        if self.parted:
-            self.parent = None
-            return
-        key, bound = self.member, self.count
+    def _key(self, key: torch.Tensor, bound: int, position: torch.Tensor) -> torch.Tensor:
+        """key · P^N + the agents' positions, exact: renumbered before it could overflow int64."""
         for i in range(self.agents):
-            if bound * self.positions >= _KEY_LIMIT:  # renumber the keys so far before they could overflow
+            if bound * self.positions >= _KEY_LIMIT:
                 distinct, key = torch.unique(key, return_inverse=True)
                 bound = len(distinct)
             key, bound = key * self.positions + position[:, i], bound * self.positions
-        distinct, member = torch.unique(key, return_inverse=True)
-        count, device = len(distinct), key.device
-        if count * 4 > self.episodes * 3:  # (nearly) all parted: the episodes themselves, in order, from here on
-            parent, count = None if first else self.member, self.episodes
-            self.member, self.parted = torch.arange(count, device=device), True
-        else:  # keys are sorted with the old group first, so an unsplit grouping keeps its order
-            parent = None if first or count == self.count else (
-                torch.empty(count, dtype=torch.long, device=device).scatter_(0, member, self.member))
-            self.member = member
-        self.parent, self.count = parent, count
-        self._rep = None if self.parted else torch.empty(count, dtype=torch.long, device=device).scatter_(
-            0, member, torch.arange(self.episodes, device=device))
+        return key
 
     def advance(self, position: torch.Tensor) -> None:
         """Regroup after a move: position (E, N), every agent's pose index now."""
-        self._regroup(position)
+        if not self.parted:
+            self.regroup(self._key(self.member, self.count, position))
+        else:
+            self.parent = None
 
     def _rows(self, groups: torch.Tensor) -> torch.Tensor:
         return (groups[:, None] * self.agents + torch.arange(self.agents, device=groups.device)).reshape(-1)
@@ -82,4 +66,4 @@ class Branches:
 
     def rep_rows(self) -> torch.Tensor | None:
         """(G·N,) one episode row of each group row: where a group's agents stand."""
-        return None if self.parted else self._rows(self._rep)
+        return None if self.parted else self._rows(self.rep)

@@ -18,7 +18,7 @@ class _Apart(alike_module.Alike):
     """Every episode its own group: the loop row by row, the reference."""
 
     def __init__(self, key: torch.Tensor):
-        self.episodes = len(key)
+        self.episodes, self.device = len(key), key.device
         self._part(None)
 
 
