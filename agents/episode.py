@@ -19,7 +19,7 @@ from agents import world
 from agents.alike import Alike
 from agents.net import AgentNet
 from agents.draws import agent_draws
-from agents.perception import perceive_each, perceive_rows
+from agents.perception import SeenPercepts, perceive_each
 
 
 class Trajectory(NamedTuple):
@@ -73,11 +73,14 @@ def run_episodes(
     poses, taken = [pose], []
     waited = 0.0
 
+    # rollouts of one image revisit windows (all of them at step 0, and walks cross): each distinct one perceived
+    # once over the batch's steps, without the trainer's sharing of uniform windows across images (at an agent's
+    # B·R rows its bookkeeping costs more than its few merges save: docs/SWARM.md)
+    seen = SeenPercepts(net, images, f, T * G, decide) if R > 1 else None
+
     def perceive(pose: torch.Tensor) -> torch.Tensor:
-        if R > 1:  # rollouts of one image revisit windows (all of them at step 0): each distinct one perceived once
-            # without the trainer's sharing of uniform windows across images: at an agent's B·R rows its
-            # bookkeeping costs more than the few merges save (measured in docs/SWARM.md)
-            return perceive_rows(net, images, image_index, pose, f, decide, uniform=False)
+        if seen is not None:
+            return seen(image_index, pose)
         return perceive_each(net, images, image_index, pose, f, decide)
 
     percept = perceive(pose)

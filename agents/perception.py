@@ -58,6 +58,78 @@ def perceive_each(
     return agent_step.perceive(net, obs, world.normalise_pose(poses, H, W, window), decide, trains)
 
 
+class WindowSlots:
+    """Where each distinct (image, pose) of an episode batch sits in a table of its percepts, over all of
+    the batch's steps: a window seen at an earlier step, by any rollout of its image, is looked up.
+
+    Poses are kept as position indices y·W' + x (W' = W − f + 1) and rows as keys image·P + position
+    (P positions per image); `windows` views every f×f window of every image, so cutting out the new
+    ones is one lookup. Subclasses fill the table: learner/sampled.Percepts ([b, λ] and both cells'
+    projections, for the trainer's decision chain) and SeenPercepts (an agent's step percepts).
+    """
+
+    def __init__(self, images: torch.Tensor, window: int):
+        B, _, H, W = images.shape
+        f = window
+        self.height, self.width, self.window = H, W, f
+        self.wide = W - f + 1
+        self.positions = (H - f + 1) * self.wide
+        # every f×f window of every image as a view (B, H', W', C, f, f): what world.observe cuts out
+        self.windows = images.unfold(2, f, 1).unfold(3, f, 1).permute(0, 2, 3, 1, 4, 5)
+        self.slot = torch.full((B * self.positions,), -1, dtype=torch.long, device=images.device)
+        self.size = 0
+
+    def position(self, pose: torch.Tensor) -> torch.Tensor:
+        return pose[:, 0] * self.wide + pose[:, 1]
+
+    def pose(self, position: torch.Tensor) -> torch.Tensor:
+        return torch.stack([position // self.wide, position % self.wide], dim=-1)
+
+    def lookup(self, key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(the table slot of every key, the keys seen for the first time, sorted, or None): the new keys get
+        the slots size, size + 1, … in that order, which the caller fills."""
+        slot = self.slot[key]
+        new = slot < 0
+        if not new.any():
+            return slot, None
+        fresh = torch.unique(key[new])
+        self.slot[fresh] = torch.arange(self.size, self.size + len(fresh), device=key.device)
+        self.size += len(fresh)
+        return self.slot[key], fresh
+
+    def observe(self, fresh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(windows (rows, C, f, f), positions) of keys."""
+        image, position = fresh // self.positions, fresh % self.positions
+        return self.windows[image, position // self.wide, position % self.wide], position
+
+
+class SeenPercepts(WindowSlots):
+    """An agent's step percepts (agents/step.perceive of its rows) for one episode batch, each distinct
+    (image, pose) perceived once over all the batch's steps, not once per step.
+
+    A percept depends only on the window and the pose, and the rows of a step's new windows are computed
+    by the very function every driver calls; so the values are those of perceiving every row (up to how the
+    matmul groups its rows: tests/test_perception.py). The rollouts of an image start at the same poses and
+    walks cross: at f=4, T=7, N_r=4 an untrained policy's rows are 47% distinct over the batch, 85% per step.
+    """
+
+    def __init__(self, net: AgentNet, images: torch.Tensor, window: int, capacity: int, decide: bool):
+        super().__init__(images, window)
+        self.net, self.decide = net, decide
+        # capacity: the batch's rows over its steps, the most distinct windows it can hold
+        self.table = torch.empty(capacity, (8 if decide else 4) * net.cfg.hidden, device=images.device)
+
+    def __call__(self, image_index: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        """The percepts (rows, 8n; 4n without the decision cell) of the rows at (image_index, pose)."""
+        start = self.size
+        slot, fresh = self.lookup(image_index * self.positions + self.position(pose))
+        if fresh is not None:
+            obs, position = self.observe(fresh)
+            npose = world.normalise_pose(self.pose(position), self.height, self.width, self.window)
+            self.table[start:self.size] = agent_step.perceive(self.net, obs, npose, self.decide)
+        return self.table.index_select(0, slot)
+
+
 class _GatherRows(torch.autograd.Function):
     """src.index_select(0, index) whose backward is one index_add_: index_select's own backward
     expands the index to the gradient's shape and scatters (1.3 ms against 0.4 ms for 1,792 × 256)."""

@@ -1,9 +1,11 @@
-"""One agent process's episode loop (agents/episode.py) with and without per-step sharing of percepts.
+"""One agent process's episode loop (agents/episode.py) with and without sharing percepts.
 
 An agent perceives its B·R rows at every step; rollouts of one image at the same pose (all of them at
-step 0, and more as a trained policy agrees with itself) need one percept. This times the loop as it
-is (agents/perception.perceive_rows when R > 1) against perceiving every row, alternated batch by
-batch in one process, by thread CPU time, on the shipped model and MNIST's training images.
+step 0, and more as a trained policy agrees with itself) need one percept, and so does a window that a
+row saw at an earlier step. This times the loop as it is (agents/perception.SeenPercepts when R > 1:
+each distinct window once per batch) against the two ways before it: each distinct window once per
+step (agents/perception.perceive_rows) and every row perceived; alternated batch by batch in one
+process, by thread CPU time, on the shipped model and MNIST's training images.
 
     MAIC_DATA_DIR=... python benchmarks/agent_loop.py [--model mnist-f4t7] [--rollouts 4] [--policies sample,uniform]
 """
@@ -18,16 +20,28 @@ import torch
 
 from agents import episode, world
 from agents.data import load_dataset
-from agents.perception import perceive_each
+from agents.perception import perceive_each, perceive_rows
 from agents.sources import data_dir
 from learner.checkpoint import load_model
 from learner.config import TrainConfig
 from learner.models import resolve_model
 
 
-def every_row(net, images, image_index, pose, f, decide, uniform=True):
-    """perceive_rows' signature, perceiving every row: the agent's loop before it shared percepts."""
-    return perceive_each(net, images, image_index, pose, f, decide)
+class PerStep:
+    """SeenPercepts' interface, each distinct window perceived once per step (the loop of c4c0d41)."""
+
+    def __init__(self, net, images, window, capacity, decide):
+        self.net, self.images, self.window, self.decide = net, images, window, decide
+
+    def __call__(self, image_index, pose):
+        return perceive_rows(self.net, self.images, image_index, pose, self.window, self.decide, uniform=False)
+
+
+class EveryRow(PerStep):
+    """Every row perceived: the loop before agents shared percepts."""
+
+    def __call__(self, image_index, pose):
+        return perceive_each(self.net, self.images, image_index, pose, self.window, self.decide)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -47,7 +61,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     B, R, N = args.batch_size, args.rollouts, cfg.agents
     _, _, H, W = ds.images.shape
     g = torch.Generator().manual_seed(0)
-    real = episode.perceive_rows
+    real = episode.SeenPercepts
 
     def batch(policy: str, k: int) -> dict:
         idx = torch.arange(k * B, (k + 1) * B)
@@ -59,21 +73,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
     inbox = torch.zeros(B * R, 1, net.cfg.message)
     rows = []
     for policy in args.policies.split(","):
-        times: dict[str, list[float]] = {"as is": [], "every row": []}
+        times: dict[str, list[float]] = {"as is": [], "per step": [], "every row": []}
         for k in range(args.batches):
-            order = (("as is", real), ("every row", every_row))
-            ep = batch(policy, k % 20)  # both ways run the same batch
+            order = (("as is", real), ("per step", PerStep), ("every row", EveryRow))
+            ep = batch(policy, k % 20)  # every way runs the same batch
             for name, fn in order if k % 2 else order[::-1]:
-                episode.perceive_rows = fn  # (R = 1 calls perceive_each either way)
+                episode.SeenPercepts = fn  # (R = 1 calls perceive_each either way)
                 try:
                     t0 = time.thread_time()
                     episode.run_episodes(net, ep, 0, torch.ones(1, 1), 1, lambda t, m: None, lambda t: inbox, True)
                     times[name].append(time.thread_time() - t0)
                 finally:
-                    episode.perceive_rows = real
+                    episode.SeenPercepts = real
         med = {n: statistics.median(v[10:]) * 1e3 for n, v in times.items()}
         rows.append({"model": args.model, "policy": policy, "rows": B * R, "horizon": cfg.horizon,
-                     "ms_per_batch": {n: round(x, 2) for n, x in med.items()}, "speedup": round(med["every row"] / med["as is"], 3)})
+                     "ms_per_batch": {n: round(x, 2) for n, x in med.items()}, "speedup": round(med["every row"] / med["as is"], 3),
+                     "speedup_over_per_step": round(med["per step"] / med["as is"], 3)})
         print(json.dumps(rows[-1]), flush=True)
     torch.set_num_threads(threads)
     return rows

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import shutil
 import sys
 import tempfile
@@ -169,6 +170,11 @@ def cmd_swarm(args: argparse.Namespace) -> int:
 
         plan = resumed_plan(plan)
     graph = plan.train.load_graph()  # refuse a bad graph before anything starts
+    from deploy.capacity import oversubscribed
+
+    crowded = oversubscribed(plan.train.agents + 2, plan.train.threads, os.cpu_count() or 1)  # agents, learner, world
+    if crowded:
+        log.warning("maic swarm: %s", crowded)
     if args.secure and plan.swarm.zenoh_config:
         raise ConfigError(f"--secure with --zenoh-config {plan.swarm.zenoh_config}: choose one (--secure builds the sessions itself)")
     if not 0 <= args.watch_port <= 65535:

@@ -67,16 +67,21 @@ def join(batch: int, image_ids: torch.Tensor, images: torch.Tensor, labels: torc
 
 
 def replay(net: AgentNet, traj: Trajectories, mix: torch.Tensor, cfg: WorldConfig, reward_kind: str = "l2",
-           baseline: bool = False, communicate: bool = True) -> Replayed:
+           baseline: bool = False, communicate: bool = True, early: Rollout | None = None) -> Replayed:
     """The loss of the recorded episodes under `net`, with autograd.
 
     A random walk's moves do not depend on the weights (the trainer's stage 1 has log p = 0), so for
     policy "uniform" the log p term is left out, exactly as in the vectorized trainer. The rollout runs
     under the behaviour policy itself with the recorded moves in place of its draws (learner/rollout.py),
-    so that it takes the trainer's very path and a swarm trains to the trainer's bits.
+    so that it takes the trainer's very path and a swarm trains to the trainer's bits. `early` is the
+    batch's rollout run before its trajectories came (learner/ahead.py), under the same weights: taken
+    where its moves are the recorded ones.
     """
     policy = traj.policy if traj.policy in ("uniform", "sample") else "replay"
-    out = rollout(net, traj.images, traj.poses0, mix, cfg, policy, actions=traj.actions, communicate=communicate)
+    if early is not None and policy == "sample" and torch.equal(early.actions, traj.actions):
+        out = early
+    else:
+        out = rollout(net, traj.images, traj.poses0, mix, cfg, policy, actions=traj.actions, communicate=communicate)
     r = reward(out.q_bar, traj.labels, reward_kind)
     log_prob = torch.zeros_like(out.log_prob) if traj.policy == "uniform" else out.log_prob
     return Replayed(generalized_pg_loss(log_prob, r, baseline), r, out)
@@ -94,3 +99,23 @@ def gaps(traj: Trajectories, replayed: Replayed) -> dict[str, float]:
         "q_gap": float((out.q.detach() - traj.q).abs().max()) if traj.q.numel() else 0.0,
         "pose_mismatches": int((out.poses != traj.poses).any(-1).sum()),
     }
+
+
+class ReplayCheck:
+    """The replay check over a run: how far the replays of on-policy batches (staleness 0) came from what their
+    agents recorded (float noise: the agents' forward passes group their rows otherwise than the batched one)."""
+
+    def __init__(self) -> None:
+        self.checked = 0  # updates whose trajectories ran on the version being trained
+        self.worst_logprob = self.worst_q = 0.0  # the largest |recorded − replayed| log p and q_i among them
+
+    def add(self, staleness: int, gap: dict[str, float]) -> None:
+        if staleness == 0:
+            self.checked += 1
+            self.worst_logprob = max(self.worst_logprob, gap["logprob_gap"])
+            self.worst_q = max(self.worst_q, gap["q_gap"])
+
+    def summary(self, updates: int) -> str:
+        return (f"replay check: max |recorded - replayed log p| = {self.worst_logprob:.3g}, max |recorded - replayed q| = "
+                f"{self.worst_q:.3g} over {self.checked} on-policy updates (of {updates}; the others' batches ran on an "
+                "older version)")

@@ -29,6 +29,7 @@ from agents import step as agent_step
 from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet, GatedCell
+from agents.perception import WindowSlots
 from learner.branches import Branches
 
 
@@ -183,60 +184,43 @@ def mixer(mix: torch.Tensor):
     return apply
 
 
-class Percepts:
-    """Perception without autograd, once per distinct (image, pose) of an episode batch: a window
-    seen at an earlier step (by any rollout of the image) is looked up, not perceived again.
+class Percepts(WindowSlots):
+    """Perception without autograd, once per distinct (image, pose) of an episode batch (WindowSlots:
+    a window seen at an earlier step, by any rollout of the image, is looked up, not perceived again).
 
-    Poses are kept as position indices y·W' + x (W' = W − f + 1), so that a window, its pose
-    embedding λ and a move are each one lookup in a table made once per batch (all windows of the
-    images, λ of every position, every position's four moves). Called with a step's keys
-    (image · P + position), returns their slots: [b, λ] of slot s is b_lam[s], the belief and
-    decision cells' percept projections pre[0][s] and pre[1][s]."""
+    The pose embedding λ of every position and every position's four moves are tables made once per
+    batch, so λ and a move are one lookup each. Called with a step's keys (image · P + position),
+    returns their slots: [b, λ] of slot s is b_lam[s], the belief and decision cells' percept
+    projections pre[0][s] and pre[1][s]."""
 
     def __init__(self, net: AgentNet, images: torch.Tensor, window: int, stride: int, capacity: int):
+        super().__init__(images, window)
         self.net = net
-        B, _, H, W = images.shape
+        _, _, H, W = images.shape
         n, device, f = net.cfg.hidden, images.device, window
-        self.wide = W - f + 1
-        self.positions = (H - f + 1) * self.wide
         yx = torch.stack(torch.meshgrid(torch.arange(H - f + 1, device=device), torch.arange(self.wide, device=device),
                                         indexing="ij"), dim=2).view(-1, 2)  # the pose of each position
-        # every f×f window of every image as a view (B, H', W', C, f, f): what world.observe cuts out
-        self.windows = images.unfold(2, f, 1).unfold(3, f, 1).permute(0, 2, 3, 1, 4, 5)
         self.lam = net.pose(world.normalise_pose(yx, H, W, f))  # λ of every position
         moved = world.move(yx.repeat_interleave(4, dim=0), torch.arange(4, device=device).repeat(self.positions), stride, H, W, f)
         self.next = (moved[:, 0] * self.wide + moved[:, 1]).view(self.positions, 4)  # position after each action
-        self.slot = torch.full((B * self.positions,), -1, dtype=torch.long, device=device)
         self.table = torch.empty(capacity, 2 * n, device=device)  # [b, λ] per slot
         self.pre = [torch.empty(capacity, 4 * n, device=device) for _ in range(2)]  # belief, decision projections
-        self.size = 0
 
     @property
     def b_lam(self) -> torch.Tensor:
         return self.table[: self.size]
 
-    def position(self, pose: torch.Tensor) -> torch.Tensor:
-        return pose[:, 0] * self.wide + pose[:, 1]
-
-    def pose(self, position: torch.Tensor) -> torch.Tensor:
-        return torch.stack([position // self.wide, position % self.wide], dim=-1)
-
     def __call__(self, key: torch.Tensor) -> torch.Tensor:
         net = self.net
-        slot = self.slot[key]
-        new = slot < 0
-        if new.any():
-            fresh = torch.unique(key[new])
-            rows = slice(self.size, self.size + len(fresh))
+        start = self.size
+        slot, fresh = self.lookup(key)
+        if fresh is not None:
+            rows = slice(start, self.size)
             b_lam = self.table[rows]
-            image, position = fresh // self.positions, fresh % self.positions
-            obs = self.windows[image, position // self.wide, position % self.wide]
+            obs, position = self.observe(fresh)
             torch.cat([net.features(obs), self.lam[position]], dim=1, out=b_lam)
             for cell, pre in zip((net.belief, net.decision), self.pre):
                 torch.addmm(cell.bias, b_lam, cell.percept_weight.t(), out=pre[rows])
-            self.slot[fresh] = torch.arange(rows.start, rows.stop, device=key.device)
-            self.size = rows.stop
-            slot = self.slot[key]
         return slot
 
 

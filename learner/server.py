@@ -36,6 +36,7 @@ from agents.swarm_config import SwarmConfig
 from bus import keys, wire
 from bus.node import BusNode, Pub, Stop, Sub
 from learner import checkpoint, metrics, replay
+from learner.ahead import Ahead
 from learner.config import TrainConfig
 from learner.loss import accuracy
 from learner.schedule import stage_of
@@ -54,19 +55,10 @@ class LearnerNode(BusNode):
                  train: bool = True, out: str | Path = "", last_batch: int = -1, optimizer_state: dict | None = None,
                  stage: int | None = None, note: str = ""):
         super().__init__(swarm.run, swarm.bus(graph.n), "learner", 0)
-        self.cfg = cfg
-        self.swarm = swarm
-        self.graph = graph
-        self.n = graph.n
-        self.mix = graph.mix_matrix()
-        self.net = net
-        self.version = version
-        self.training = train
-        self.out = Path(out or cfg.out)
-        self.last_batch = last_batch
+        self.cfg, self.swarm, self.graph, self.n, self.mix = cfg, swarm, graph, graph.n, graph.mix_matrix()
+        self.net, self.version, self.training, self.out, self.last_batch = net, version, train, Path(out or cfg.out), last_batch
         self.stage = stage if stage is not None else stage_of(cfg, 0)
-        self.epoch = 0
-        self.updates = 0
+        self.epoch = self.updates = 0
         self.opt = make_optimizer(net, self.stage, cfg) if train else None
         if optimizer_state is not None and self.opt is not None:
             self.opt.load_state_dict(optimizer_state)
@@ -74,14 +66,12 @@ class LearnerNode(BusNode):
         # the epoch's train accuracy from the replays, summed as learner/train.py sums it: (epoch, Σ accuracy·B, Σ B)
         self.train_sums: tuple[int, float, int] = (-1, 0.0, 0)
         self._note = note
-        self._checked = 0  # updates whose trajectories ran on the version being trained (staleness 0)
-        self._worst_gap = 0.0  # the largest |recorded − replayed log p| among them
-        self._worst_q_gap = 0.0  # the largest |recorded − replayed q_i| among them
-        self._weights_bytes = b""
+        self.check = replay.ReplayCheck()
+        self._weights_bytes = self._status_bytes = b""
         self._floor = -1  # the last batch applied or given up by this process: older payloads are replays
         self._stale: set[int] = set()  # batches whose episodes came for an applied slot: their other parts are replays too
         self._saved = version  # the version of the newest checkpoint on disk
-        self._status_bytes = b""
+        self.ahead = Ahead()  # an on-policy batch's forward pass, run while its agents run it (learner/ahead.py)
         self.tb = open_writer(train and cfg.tensorboard, self.out)  # --tensorboard: each update's row, as scalars
 
     # ----------------------------------------------------------------------------- building
@@ -236,9 +226,7 @@ class LearnerNode(BusNode):
         except Stop as stop:
             log.info("learner: stop (%s) after %d updates; weights version %d", stop, self.updates, self.version)
             if self.training:
-                log.info("learner: replay check: max |recorded - replayed log p| = %.3g, max |recorded - replayed q| = %.3g "
-                         "over %d on-policy updates (of %d; the others' batches ran on an older version)", self._worst_gap,
-                         self._worst_q_gap, self._checked, self.updates)
+                log.info("learner: %s%s", self.check.summary(self.updates), self.ahead.summary())
             if self.training and self.updates and self._saved != self.version:
                 path = self.save(final=True)
                 log.info("learner: checkpoint %s", path)
@@ -246,6 +234,7 @@ class LearnerNode(BusNode):
                 log.info("learner: checkpoint %s (version %d)", self.out / "last.pt", self._saved)
             return 0
         finally:
+            self.ahead.close()
             self.tb.close()
             self.close()
 
@@ -267,10 +256,17 @@ class LearnerNode(BusNode):
                             items.pop(("ok", b))[0])
                 if time.monotonic() - items[("ok", b)][1] > INCOMPLETE_GRACE:
                     return ("give up", b)
+            for key in items:  # nothing to apply yet: run the next on-policy batch ahead, while its agents run it
+                if key[0] == "ep" and self.ahead.wants(key[1], items[key], self.version, self.stage):
+                    return ("ahead", key[1], items[key])
             return None
 
         job = self.wait(ready, 1.0)
         if job is None:
+            return None
+        if job[0] == "ahead":
+            self.net.train()
+            self.ahead.start(job[1], self.version, self.net, job[2], self.mix, self.cfg.layout, self.n)
             return None
         if job[0] == "old":
             self._discard(job[1], "its slot is already applied")
@@ -303,6 +299,7 @@ class LearnerNode(BusNode):
             for _ in late if key[0] == "traj" else [late] if key[0] == "took" else ():
                 self.drops.drop("trajectory", f"agent {key[2]} batch {b}: {why}")
         self._floor = max(self._floor, b)
+        self.ahead.drop(b)
 
     def _give_up(self, b: int, why: str = "") -> None:
         """Batch b cannot be applied: its parts go, the version stays, the status names b (the world
@@ -344,7 +341,9 @@ class LearnerNode(BusNode):
         set_learning_rate(self.opt, self.cfg, ep["epoch"])
         wcfg = WorldConfig(window=ep["window"], stride=ep["stride"], horizon=ep["horizon"], layout=self.cfg.layout)
         self.net.train()
-        rep = replay.replay(self.net, traj, self.mix, wcfg, self.cfg.reward, self.cfg.baseline, ep["communicate"])
+        early = self.ahead.take(b, self.version)
+        rep = replay.replay(self.net, traj, self.mix, wcfg, self.cfg.reward, self.cfg.baseline, ep["communicate"], early)
+        self.ahead.hits += early is not None and rep.out is early
         self.opt.zero_grad(set_to_none=True)
         rep.loss.backward()
         self.opt.step()
@@ -353,10 +352,7 @@ class LearnerNode(BusNode):
         B = len(traj.labels)  # the epoch's train accuracy, summed in the trainer's order and float64 (learner/train.py)
         self.train_sums = (e, correct + accuracy(rep.out.q_bar, traj.labels) * B, seen + B)
         staleness = self.version - traj.version
-        if staleness == 0:
-            self._checked += 1
-            self._worst_gap = max(self._worst_gap, g["logprob_gap"])
-            self._worst_q_gap = max(self._worst_q_gap, g["q_gap"])
+        self.check.add(staleness, g)
         self.version += 1
         self.updates += 1
         self.last_batch = b

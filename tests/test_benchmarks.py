@@ -138,7 +138,8 @@ def test_plain_reference_computes_maics_loss_and_gradients(stage, policy_trains,
         ours = _gated_grads(theirs) if name in ("belief", "decision") else dict(theirs.named_parameters())
         for key, p in mine.named_parameters():
             other = ours[key] if name in ("belief", "decision") else ours[key].grad
-            assert (p.grad - other).abs().max() <= 1e-4 * other.abs().max() + 1e-12, (name, key)
+            # float32 noise: 1.1e-4 of a 4e-6 gradient (cancelling terms) on an AVX-512 host
+            assert (p.grad - other).abs().max() <= 1e-4 * other.abs().max() + 1e-9, (name, key)
             compared += 1
     assert compared == sum(1 for name in trained for _ in getattr(net, name).parameters())
     assert all(p.grad is None for p in ref.parameters() if not p.requires_grad)
@@ -163,8 +164,8 @@ def test_agent_loop_times_an_agent_with_and_without_shared_percepts(mnist_dir, m
     from agent_loop import main
     from agents import episode
 
-    real = episode.perceive_rows
+    real = episode.SeenPercepts
     rows = main(["--batch-size", "4", "--rollouts", "3", "--batches", "12", "--policies", "sample,greedy"])
     assert [r["policy"] for r in rows] == ["sample", "greedy"] and all(r["rows"] == 12 for r in rows)
-    assert all(t > 0 for r in rows for t in r["ms_per_batch"].values())
-    assert episode.perceive_rows is real  # the loop is left as it was
+    assert all(len(r["ms_per_batch"]) == 3 and t > 0 for r in rows for t in r["ms_per_batch"].values())
+    assert episode.SeenPercepts is real  # the loop is left as it was

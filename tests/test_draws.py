@@ -57,9 +57,10 @@ def test_the_draws_follow_seed_slot_and_agent_and_nothing_else():
     assert whole.shape == (6, 4, 3, 3) and torch.equal(whole[..., 1].reshape(6, 12), a)
 
 
-def test_an_agent_perceives_each_distinct_window_of_a_step_once():
-    """agents/episode.py perceives through agents/perception.perceive_rows, as the trainer does: rollouts of
-    one image at the same pose (all of them at step 0) share one percept, and q is the rollout's."""
+def test_an_agent_perceives_each_distinct_window_of_a_batch_once():
+    """agents/episode.py perceives through agents/perception.SeenPercepts: rollouts of one image at the same
+    pose (all of them at step 0) share one percept, a window seen at an earlier step is not perceived again,
+    and q is the rollout's."""
     torch.manual_seed(0)
     net = AgentNet(MODEL).eval()
     ep = episodes("sample", slot=3)
@@ -73,8 +74,10 @@ def test_an_agent_perceives_each_distinct_window_of_a_step_once():
     finally:
         hook.remove()
     image = torch.arange(B).repeat_interleave(R)
-    distinct = [len(torch.unique(torch.stack([image, got.poses[t, :, 0], got.poses[t, :, 1]], dim=1), dim=0)) for t in range(T)]
-    assert perceived == distinct and distinct[0] == B and sum(distinct) < T * B * R  # random images: no blank windows
+    keys = [set(map(tuple, torch.stack([image, got.poses[t, :, 0], got.poses[t, :, 1]], dim=1).tolist())) for t in range(T)]
+    new = [len(k - set().union(*keys[:t])) for t, k in enumerate(keys)]  # windows no earlier step saw
+    assert perceived == [n for n in new if n] and new[0] == B  # random images: no blank windows
+    assert sum(new) < sum(len(k) for k in keys) < T * B * R  # fewer than once per step, which is fewer than every row
     with torch.no_grad():
         draws = batch_draws("sample", ep["seed"], ep["slot"], N, T - 1, B, R, MODEL.actions)
         want = rollout(net, ep["images"], ep["poses0"], torch.zeros(N, N), WorldConfig(window=4, horizon=T), "sample",

@@ -112,6 +112,15 @@ def test_the_capacity_figures_scale_with_the_start():
     capacity.check(2, "fork", "peer")  # two agents fit any machine that runs the suite
 
 
+def test_threads_that_outnumber_the_cores_across_a_swarms_processes_are_warned_of():
+    from deploy.capacity import oversubscribed
+
+    assert oversubscribed(4, 1, 2) == "" and oversubscribed(2, 2, 4) == ""  # one thread each, or room for all
+    warning = oversubscribed(4, 2, 2)
+    assert "4 processes takes 2 torch threads, 8 on 2 cores" in warning and warning.endswith("--threads 1 is faster here")
+    assert oversubscribed(10, 4, 16).endswith("--threads 1 is faster here") and "--threads 2 " in oversubscribed(4, 8, 8)
+
+
 def test_a_mesh_of_peers_too_large_is_refused_in_one_line(capsys):
     from deploy.cli import main
 

@@ -180,9 +180,13 @@ def test_training_through_the_swarm_is_the_vectorized_trainers_bit_for_bit(swarm
     # the learner replayed what the agents did (float noise where they ran its version): every sampled batch
     # on-policy, random walks a version behind or not (learner/world_train.py overlaps them)
     m = s.wait_line(r"replay check: max \|recorded - replayed log p\| = (\S+), max \|recorded - replayed q\| = (\S+) "
-                    r"over (\d+) on-policy updates \(of (\d+);")[1]
+                    r"over (\d+) on-policy updates \(of (\d+);.* (\d+) sampled batch\(es\) ran here while their agents ran "
+                    r"them, (\d+) of them with every move")[1]
     assert float(m.group(1)) < 1e-4 and float(m.group(2)) < 1e-4
     assert 4096 // 64 < int(m.group(3)) < int(m.group(4)) == 2 * 4096 // 64  # (<: stage 1 overlapped)
+    # the learner ran stage 2's batches while their agents did (learner/ahead.py; each epoch's first waits for the
+    # stage's switch), and took those runs, the agents' moves agreeing
+    assert 4096 // 64 - 2 <= int(m.group(5)) <= 4096 // 64 and int(m.group(6)) >= int(m.group(5)) - 2
     # the swarm-trained checkpoint is a core checkpoint: the vectorized evaluator agrees with the swarm's test accuracy
     from learner.checkpoint import load_model
 
