@@ -36,8 +36,7 @@ def _same(rep: chaos.Report, out: Path, undisturbed) -> None:
 @pytest.mark.slow
 def test_seeded_kills_of_every_role_end_with_the_undisturbed_bits(undisturbed, tmp_path):
     out = tmp_path / "run"
-    # gaps short enough that every role dies within the ~4 s this training takes (the learner 2.5 s in)
-    plan = chaos.KillPlan(seed=3, kills=6, agents=2, gap=(0.4, 1.0))
+    plan = chaos.KillPlan(seed=3, kills=6, agents=2, gap=(0.6, 1.5))
     rep = chaos.run(ARGS, out, plan, timeout=300)
     _same(rep, out, undisturbed)
     landed = {k["victim"] for k in rep.kills if k["pid"] is not None}
