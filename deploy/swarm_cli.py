@@ -302,6 +302,12 @@ def _world(args: argparse.Namespace) -> int:
     from learner.world_node import WorldError, WorldNode
 
     _process("world", args)
+    # the world's tensor work is small (a batch's images, the vote); at torch's default of one thread per core
+    # an OpenMP worker spins at its barrier after each op: 15% of a core during stage 2, measured per thread
+    # from /proc (docs/SWARM.md), taken from the agents and the learner
+    import torch
+
+    torch.set_num_threads(1)
     plan = plan_of(args)
     cfg, swarm, evaluating = plan.train, plan.swarm, plan.mode == "eval"
     graph = cfg.load_graph()
