@@ -46,7 +46,7 @@ class EveryRow(PerStep):
 
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="mnist-f4t7")
+    ap.add_argument("--model", default="mnist-f4t7", help="a shipped model's name or a checkpoint file")
     ap.add_argument("--rollouts", type=int, default=4)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--policies", default="sample,uniform,greedy")
