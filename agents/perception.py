@@ -1,10 +1,12 @@
 """Perception once per distinct window: a percept depends only on the window's pixels and the pose.
 
 Every driver that perceives many rows at once calls perceive_rows: the trainer over all T steps of
-a random walk or replay, the evaluator and the sampled path step by step, and an agent process on
-its B·R rows of each step (agents/episode.py). Rows that share (image, pose), and uniform windows
-(MNIST's blank border) that share content and pose across images, are perceived once and gathered
-back; tests/test_step.py checks the values and gradients against perceiving every row.
+a random walk or replay, the evaluator and the sampled path step by step. Rows that share (image,
+pose), and uniform windows (MNIST's blank border) that share content and pose across images, are
+perceived once and gathered back; tests/test_step.py checks the values and gradients against
+perceiving every row. Drivers that learn the poses step by step keep a batch's percepts by (image,
+pose) over its steps instead (WindowSlots): an agent process (SeenPercepts, agents/episode.py) and
+the trainer's stage 2 (learner/sampled.Percepts).
 """
 from __future__ import annotations
 
@@ -109,7 +111,7 @@ class SeenPercepts(WindowSlots):
 
     A percept depends only on the window and the pose, and the rows of a step's new windows are computed
     by the very function every driver calls; so the values are those of perceiving every row (up to how the
-    matmul groups its rows: tests/test_perception.py). The rollouts of an image start at the same poses and
+    matmul groups its rows: tests/test_step.py). The rollouts of an image start at the same poses and
     walks cross: at f=4, T=7, N_r=4 an untrained policy's rows are 47% distinct over the batch, 85% per step.
     """
 

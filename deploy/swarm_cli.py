@@ -149,11 +149,18 @@ def plan_of(args: argparse.Namespace, needs_mode: bool = True):
     return plan
 
 
-def _process(role: str, args: argparse.Namespace):
+def _process(role: str, args: argparse.Namespace, torch_threads: int = 0):
+    """Logging, signals and the parent watch; `torch_threads` for a role that never sets its own: at torch's
+    default of one thread per core an OpenMP worker spins at its barrier after each small op (the world's:
+    15% of a core during stage 2, measured per thread from /proc; docs/SWARM.md), CPU the agents lack."""
     from deploy.lifecycle import install, setup_logging
 
     setup_logging(role)
     install(args.parent_pid)
+    if torch_threads:
+        import torch
+
+        torch.set_num_threads(torch_threads)
 
 
 # --------------------------------------------------------------------------------- commands
@@ -301,13 +308,7 @@ def _world(args: argparse.Namespace) -> int:
     from learner import journal
     from learner.world_node import WorldError, WorldNode
 
-    _process("world", args)
-    # the world's tensor work is small (a batch's images, the vote); at torch's default of one thread per core
-    # an OpenMP worker spins at its barrier after each op: 15% of a core during stage 2, measured per thread
-    # from /proc (docs/SWARM.md), taken from the agents and the learner
-    import torch
-
-    torch.set_num_threads(1)
+    _process("world", args, torch_threads=1)  # its tensor work is small: a batch's images, the vote
     plan = plan_of(args)
     cfg, swarm, evaluating = plan.train, plan.swarm, plan.mode == "eval"
     graph = cfg.load_graph()

@@ -261,3 +261,36 @@ def test_gather_rows_equals_index_select_in_value_and_gradient():
     (g_want,) = torch.autograd.grad((want * probe).sum(), src)
     assert torch.allclose(g_got, g_want, atol=1e-6)
     assert not g_got[[2, 4, 5]].any() and g_got[3].abs().sum() > 0  # rows never gathered get none
+
+
+@pytest.mark.parametrize("decide", [False, True])
+def test_an_agents_seen_percepts_are_every_rows_percepts_over_the_steps(decide):
+    """agents/perception.SeenPercepts, fed a batch's steps one after another, returns each row's percept as
+    perceiving it alone would, and perceives a window only the first time any row of any step is at it."""
+    from agents.perception import SeenPercepts
+
+    torch.manual_seed(0)
+    net = AgentNet(MODEL).eval()
+    g = torch.Generator().manual_seed(6)
+    B, rows, steps = 3, 40, 5
+    images = torch.rand(B, MODEL.channels, H, W, generator=g)
+    index = torch.randint(0, B, (rows,), generator=g)
+    pose = world.initial_poses("random", rows, 1, H, W, MODEL.window, g).view(rows, 2)
+    seen = SeenPercepts(net, images, MODEL.window, steps * rows, decide)
+    perceived, known = [], set()
+    hook = net.features.register_forward_hook(lambda m, args, out: perceived.append(out.shape[0]))
+    try:
+        with torch.inference_mode():
+            for t in range(steps):
+                got = seen(index, pose)
+                new = set(zip(index.tolist(), pose[:, 0].tolist(), pose[:, 1].tolist())) - known
+                known |= new
+                assert perceived == ([len(new)] if new else []), t  # only the windows no earlier step saw
+                obs = world.observe(images, index, pose, MODEL.window)
+                want = agent_step.perceive(net, obs, world.normalise_pose(pose, H, W, MODEL.window), decide)
+                assert got.shape == want.shape and torch.allclose(got, want, **TOL), t
+                perceived.clear()
+                pose = world.move(pose, torch.randint(0, 4, (rows,), generator=g), 2, H, W, MODEL.window)
+    finally:
+        hook.remove()
+    assert seen.size == len(known) < steps * rows
