@@ -83,9 +83,9 @@ def check(agents: int, start: str, mode: str) -> None:
 
 def oversubscribed(processes: int, threads: int, cores: int) -> str:
     """A warning where every one of a swarm's `processes` taking `threads` torch threads outnumbers the cores,
-    else ''. The agents of a batch and the learner run at once, and torch's threads then wait on each other:
-    benchmarks/swarm_train_cpu.py's recipe at --threads 2 took 3.0x the trainer's time (at --threads 2) on 2 cores,
-    against 1.8x, both at --threads 1 (docs/SWARM.md, 2026-12-25)."""
+    else ''. The agents of a batch and the learner run at once, and torch's threads then wait on each other: on
+    2 cores benchmarks/swarm_train_cpu.py's recipe through the swarm took 3.0x the trainer's time with both at
+    --threads 2, against 1.8x with both at --threads 1 (docs/SWARM.md, 2026-12-25)."""
     if threads <= 1 or processes * threads <= cores:
         return ""
     return (f"--threads {threads}: each of the swarm's {processes} processes takes {threads} torch threads, "

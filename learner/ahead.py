@@ -59,8 +59,7 @@ class Ahead:
         return (self._early is None or self._early[0] != b) and ep["policy"] == "sample" and \
             ep["slot"] == version and ep["version"] == version and ep["stage"] == stage
 
-    def start(self, b: int, version: int, net: AgentNet, ep: Mapping, mix: torch.Tensor, layout: str, agents: int) -> None:
-        cfg = WorldConfig(window=ep["window"], stride=ep["stride"], horizon=ep["horizon"], layout=layout)
+    def start(self, b: int, version: int, net: AgentNet, ep: Mapping, mix: torch.Tensor, cfg: WorldConfig, agents: int) -> None:
         if self._pool is None:
             self._pool = ThreadPoolExecutor(1, "maic-ahead", initializer=_lowest_priority)
         self._early = (b, version, self._pool.submit(early_rollout, net, ep, mix, cfg, agents))

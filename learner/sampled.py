@@ -196,8 +196,7 @@ class Percepts(WindowSlots):
     def __init__(self, net: AgentNet, images: torch.Tensor, window: int, stride: int, capacity: int):
         super().__init__(images, window)
         self.net = net
-        _, _, H, W = images.shape
-        n, device, f = net.cfg.hidden, images.device, window
+        H, W, n, device, f = self.height, self.width, net.cfg.hidden, images.device, window
         yx = torch.stack(torch.meshgrid(torch.arange(H - f + 1, device=device), torch.arange(self.wide, device=device),
                                         indexing="ij"), dim=2).view(-1, 2)  # the pose of each position
         self.lam = net.pose(world.normalise_pose(yx, H, W, f))  # λ of every position

@@ -266,7 +266,7 @@ class LearnerNode(BusNode):
             return None
         if job[0] == "ahead":
             self.net.train()
-            self.ahead.start(job[1], self.version, self.net, job[2], self.mix, self.cfg.layout, self.n)
+            self.ahead.start(job[1], self.version, self.net, job[2], self.mix, self._world_config(job[2]), self.n)
             return None
         if job[0] == "old":
             self._discard(job[1], "its slot is already applied")
@@ -275,6 +275,10 @@ class LearnerNode(BusNode):
             self._give_up(job[1])
             return None
         return job[1:]
+
+    def _world_config(self, ep: dict) -> WorldConfig:
+        """The world of an `episodes` payload: its window, stride and horizon; the run's layout."""
+        return WorldConfig(window=ep["window"], stride=ep["stride"], horizon=ep["horizon"], layout=self.cfg.layout)
 
     def _pick(self, items: dict, b: int, i: int) -> bool:
         """Agent i's trajectory of batch b: the first candidate ("traj", a list) that fits the batch, kept
@@ -339,7 +343,7 @@ class LearnerNode(BusNode):
             self.opt = make_optimizer(self.net, self.stage, self.cfg)
             log.info("learner: stage %d", self.stage)
         set_learning_rate(self.opt, self.cfg, ep["epoch"])
-        wcfg = WorldConfig(window=ep["window"], stride=ep["stride"], horizon=ep["horizon"], layout=self.cfg.layout)
+        wcfg = self._world_config(ep)
         self.net.train()
         early = self.ahead.take(b, self.version)
         rep = replay.replay(self.net, traj, self.mix, wcfg, self.cfg.reward, self.cfg.baseline, ep["communicate"], early)

@@ -70,19 +70,20 @@ def test_a_move_the_agents_took_otherwise_is_replayed():
 
 def test_ahead_runs_only_an_on_policy_sampled_batch_of_its_slot_and_hands_it_to_that_batch_once():
     net, ep, labels, mix = _batch("decision")
+    cfg = WorldConfig(window=ep["window"], stride=ep["stride"], horizon=T, layout="inner-random")
     ahead = Ahead()
     try:
         assert ahead.wants(7, ep, 11, 2)
         for change in ({"policy": "uniform"}, {"slot": 12}, {"version": 10}, {"stage": 1}):
             assert not ahead.wants(7, {**ep, **change}, 11, 2), change
-        ahead.start(7, 11, net, ep, mix, "inner-random", N)
+        ahead.start(7, 11, net, ep, mix, cfg, N)
         assert not ahead.wants(7, ep, 11, 2)  # running already
         assert ahead.take(8, 11) is None and ahead.take(7, 11) is None  # another batch's take drops it
-        ahead.start(7, 11, net, ep, mix, "inner-random", N)
+        ahead.start(7, 11, net, ep, mix, cfg, N)
         assert ahead.take(7, 12) is None  # run on another version: of no use
-        ahead.start(7, 11, net, ep, mix, "inner-random", N)
+        ahead.start(7, 11, net, ep, mix, cfg, N)
         got = ahead.take(7, 11)
-        want = early_rollout(net, ep, mix, WorldConfig(window=4, horizon=T, layout="inner-random"), N)
+        want = early_rollout(net, ep, mix, cfg, N)
         assert got is not None and torch.equal(got.q, want.q) and torch.equal(got.actions, want.actions)
         assert ahead.take(7, 11) is None and ahead.runs == 3
         assert "3 sampled batch(es) ran here" in ahead.summary()
