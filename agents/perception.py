@@ -6,7 +6,9 @@ pose), and uniform windows (MNIST's blank border) that share content and pose ac
 perceived once and gathered back; tests/test_step.py checks the values and gradients against
 perceiving every row. Drivers that learn the poses step by step keep a batch's percepts by (image,
 pose) over its steps instead (WindowSlots): an agent process (SeenPercepts, agents/episode.py) and
-the trainer's stage 2 (learner/sampled.Percepts).
+the trainer's stage 2 (learner/sampled.Percepts, learner/sampled_all.LazyPercepts). Those tables share
+blank windows across images through one map made per batch (blank_keys), since the uniform-window
+grouping perceive_rows runs on all its rows at once would cost each step more than it saves.
 """
 from __future__ import annotations
 
@@ -66,8 +68,11 @@ class WindowSlots:
 
     Poses are kept as position indices y·W' + x (W' = W − f + 1) and rows as keys image·P + position
     (P positions per image); `windows` views every f×f window of every image, so cutting out the new
-    ones is one lookup. Subclasses fill the table: learner/sampled.Percepts ([b, λ] and both cells'
-    projections, for the trainer's decision chain) and SeenPercepts (an agent's step percepts).
+    ones is one lookup. Blank windows share one slot per position across the batch's images
+    (blank_keys: on MNIST at f=4 about 27% fewer windows to perceive at stage 2's start). Subclasses
+    fill the table: learner/sampled.Percepts ([b, λ] and both cells' projections, for the trainer's
+    decision chain), learner/sampled_all.LazyPercepts (the same, differentiable) and SeenPercepts (an
+    agent's step percepts).
     """
 
     def __init__(self, images: torch.Tensor, window: int):
@@ -80,6 +85,7 @@ class WindowSlots:
         self.windows = images.unfold(2, f, 1).unfold(3, f, 1).permute(0, 2, 3, 1, 4, 5)
         self.slot = torch.full((B * self.positions,), -1, dtype=torch.long, device=images.device)
         self.size = 0
+        self.alias = blank_keys(images, f)  # the key each key's percept is kept under, or None: every key its own
 
     def position(self, pose: torch.Tensor) -> torch.Tensor:
         return pose[:, 0] * self.wide + pose[:, 1]
@@ -89,7 +95,10 @@ class WindowSlots:
 
     def lookup(self, key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(the table slot of every key, the keys seen for the first time, sorted, or None): the new keys get
-        the slots size, size + 1, … in that order, which the caller fills."""
+        the slots size, size + 1, … in that order, which the caller fills (a blank window's key may stand for
+        other images' blank windows at its position)."""
+        if self.alias is not None:
+            key = self.alias[key]
         slot = self.slot[key]
         new = slot < 0
         if not new.any():
@@ -153,6 +162,36 @@ def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     if torch.is_grad_enabled() and src.requires_grad:
         return _GatherRows.apply(src, index)
     return src.index_select(0, index)
+
+
+def blank_keys(images: torch.Tensor, window: int) -> torch.Tensor | None:
+    """For every key image·P + position of a batch (P positions per image), the key under which its percept
+    is kept: a window whose every pixel is the background (the first image's top-left pixel, all channels;
+    MNIST's blank) takes the key of the first image that is blank there too, every other window keeps its
+    own. Equal pixels at an equal pose give an equal percept, so the values do not change, only how often
+    they are computed. None when no two windows share a key.
+
+    Only the background value is shared: grouping every uniform value as perceive_rows does costs a sort
+    over the batch's windows (1.7 ms for 32 MNIST images against 0.2 ms for this map, one thread)."""
+    B, _, H, W = images.shape
+    f = window
+    if B < 2:
+        return None
+    background = (images == images[:1, :, :1, :1]).all(dim=1)  # (B, H, W)
+    rows = background[:, :, : W - f + 1].clone()  # a pixel and the f − 1 to its right are background
+    for k in range(1, f):
+        rows &= background[:, :, k : W - f + 1 + k]
+    blank = rows[:, : H - f + 1].clone()  # ... and so are the f − 1 rows below: the f×f window
+    for k in range(1, f):
+        blank &= rows[:, k : H - f + 1 + k]
+    blank = blank.reshape(B, -1)
+    shared = blank.sum(0) > 1
+    if not shared.any():
+        return None
+    P = blank.shape[1]
+    first = blank.to(torch.uint8).argmax(0)  # the first image blank at each position
+    keys = torch.arange(B * P, device=images.device).view(B, P)
+    return torch.where(blank, first * P + keys[0], keys).view(-1)
 
 
 def uniform_windows(obs: torch.Tensor, pose: torch.Tensor) -> tuple[int, torch.Tensor] | None:

@@ -21,7 +21,7 @@ from agents import step as agent_step
 from agents import world
 from agents.config import WorldConfig
 from agents.net import AgentNet
-from agents.perception import gather_rows
+from agents.perception import WindowSlots, gather_rows
 from learner.branches import Branches
 from learner.sampled import mixer
 
@@ -59,42 +59,33 @@ class _Rows(torch.autograd.Function):
         return d_belief.new_zeros(1), None, None
 
 
-class LazyPercepts:
+class LazyPercepts(WindowSlots):
     """agents/step.perceive for a step's rows (image_index, pose) as its belief and decision parts,
-    (rows, 4n) each, from a table filled as windows are first seen; differentiable in the
-    perception weights (see the module doc)."""
+    (rows, 4n) each, from a table filled as windows are first seen (WindowSlots: by any step, any rollout
+    of the image, or any image where the window is blank); differentiable in the perception weights (see
+    the module doc)."""
 
     def __init__(self, net: AgentNet, images: torch.Tensor, window: int, capacity: int):
-        self.net, self.images, self.window = net, images, window
-        B, _, self.H, self.W = images.shape
-        device = images.device
-        self.slot = torch.full((B * self.H * self.W,), -1, dtype=torch.long, device=device)
-        self.values = torch.empty(capacity, 8 * net.cfg.hidden, device=device)
-        self.size, self.keys, self.grad = 0, [], None
+        super().__init__(images, window)
+        self.net = net
+        self.values = torch.empty(capacity, 8 * net.cfg.hidden, device=images.device)
+        self.keys, self.grad = [], None
         cells = [p for cell in (net.belief, net.decision) for p in (cell.percept_weight, cell.bias)]
         self.params = [p for p in net.parameters_of(PERCEIVING) + cells if p.requires_grad]
         self.anchor = _Table.apply(self, *self.params)
 
     def perceive(self, keys: torch.Tensor) -> torch.Tensor:
-        H, W, f = self.H, self.W, self.window
-        image, flat = keys // (H * W), keys % (H * W)
-        pose = torch.stack([flat // W, flat % W], dim=1)
-        obs = world.observe(self.images, image, pose, f)
-        return agent_step.perceive(self.net, obs, world.normalise_pose(pose, H, W, f), True, True)
+        obs, position = self.observe(keys)
+        pose = world.normalise_pose(self.pose(position), self.height, self.width, self.window)
+        return agent_step.perceive(self.net, obs, pose, True, True)
 
     def __call__(self, image_index: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        key = (image_index * self.H + pose[:, 0]) * self.W + pose[:, 1]
-        slot = self.slot[key]
-        new = slot < 0
-        if new.any():
-            fresh = torch.unique(key[new])
-            rows = slice(self.size, self.size + len(fresh))
+        start = self.size
+        slot, fresh = self.lookup(image_index * self.positions + self.position(pose))
+        if fresh is not None:
             with torch.no_grad():
-                self.values[rows] = self.perceive(fresh)
-            self.slot[fresh] = torch.arange(rows.start, rows.stop, device=key.device)
+                self.values[start:self.size] = self.perceive(fresh)
             self.keys.append(fresh)
-            self.size = rows.stop
-            slot = self.slot[key]
         return _Rows.apply(self.anchor, self, slot)
 
     def accumulate(self, slot: torch.Tensor, d_belief: torch.Tensor, d_decision: torch.Tensor) -> None:

@@ -12,6 +12,7 @@ from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
 from learner import sampled
 from learner.loss import generalized_pg_loss, reward
 from learner.rollout import rollout
+from support.blank import blanked, classes_seen
 
 H, W = 16, 14
 MODEL = ModelConfig(window=4, channels=2, image_height=H, image_width=W, hidden=12, message=5, classes=6, conv1=4, conv2=4)
@@ -42,14 +43,17 @@ def _both(net, images, labels, poses0, mix, cfg, modules=DECISION_MODULES, **kw)
     return out
 
 
-@pytest.mark.parametrize("layout,graph,stride,communicate,horizon", [
-    ("inner", "complete", 0, True, 6), ("random", "directed-ring", 2, True, 5), ("corners", "star", 3, False, 4),
-    ("inner", "complete", 0, True, 2)])
-def test_two_passes_equal_the_per_step_path(layout, graph, stride, communicate, horizon):
+@pytest.mark.parametrize("layout,graph,stride,communicate,horizon,blank", [
+    ("inner", "complete", 0, True, 6, False), ("random", "directed-ring", 2, True, 5, False),
+    ("corners", "star", 3, False, 4, False), ("inner", "complete", 0, True, 2, False), ("random", "complete", 2, True, 6, True)])
+def test_two_passes_equal_the_per_step_path(layout, graph, stride, communicate, horizon, blank):
+    """`blank`: images with blank blocks, whose blank windows the percept table shares across images."""
     net = _net()
     g = torch.Generator().manual_seed(1)
     B, R, N = 3, 4, 3 if graph != "star" else 4
     images, labels = torch.rand(B, MODEL.channels, H, W, generator=g), torch.randint(0, 6, (B,), generator=g)
+    if blank:
+        images = blanked(images, g)
     poses0 = world.initial_poses(layout, B * R, N, H, W, 4, g).view(B, R, N, 2)
     cfg = WorldConfig(window=4, stride=stride, horizon=horizon, layout=layout)
     noise = torch.rand(max(horizon - 1, 0), B, R, N, generator=g)
@@ -66,17 +70,22 @@ def test_two_passes_equal_the_per_step_path(layout, graph, stride, communicate, 
     if horizon > 1:
         assert all(gr.abs().sum() > 0 for gr in slow_grads)  # every decision weight got a gradient: not vacuous
         assert fast.log_prob.requires_grad and not fast.q.requires_grad
+    classes, pairs = classes_seen(images, slow.poses, 4)
+    assert (classes < pairs) == blank  # the blank case did meet windows blank in several images
 
 
-@pytest.mark.parametrize("layout,communicate", [("inner", True), ("random", False)])
-def test_policy_trains_all_perceives_lazily_with_the_per_step_paths_gradients(layout, communicate):
+@pytest.mark.parametrize("layout,communicate,blank", [("inner", True, False), ("random", False, False), ("random", True, True)])
+def test_policy_trains_all_perceives_lazily_with_the_per_step_paths_gradients(layout, communicate, blank):
     """--policy-trains all (learner/sampled_all.py): perception once per distinct window of the batch
-    gives every module the per-step path's loss and gradients."""
+    (`blank`: and once per pose for windows blank in several images) gives every module the per-step path's
+    loss and gradients."""
     net = _net()
     net.requires_grad_(True)
     g = torch.Generator().manual_seed(4)
     B, R, N, T = 3, 4, 2, 5
     images, labels = torch.rand(B, MODEL.channels, H, W, generator=g), torch.randint(0, 6, (B,), generator=g)
+    if blank:
+        images = blanked(images, g)
     poses0 = world.initial_poses(layout, B * R, N, H, W, 4, g).view(B, R, N, 2)
     assert not sampled.applies(net, "sample", True, False)
     (fast_loss, fast_grads, fast), (slow_loss, slow_grads, slow) = _both(
@@ -90,6 +99,8 @@ def test_policy_trains_all_perceives_lazily_with_the_per_step_paths_gradients(la
         assert close(a, b)
     talking = [p.numel() for name in ("decoder", "message") for p in getattr(net, name).parameters()]
     assert sum(gr.abs().sum() > 0 for gr in slow_grads) >= len(slow_grads) - (0 if communicate else len(talking))
+    classes, pairs = classes_seen(images, slow.poses, 4)
+    assert (classes < pairs) == blank  # the blank case did meet windows blank in several images
 
 
 def test_two_passes_draw_from_the_generator_as_the_per_step_path_does():

@@ -11,6 +11,7 @@ from agents.config import ModelConfig, WorldConfig
 from agents.graph import load_graph
 from agents.net import AgentNet
 from learner.rollout import rollout
+from support.blank import blanked, window_class
 
 H, W = 12, 10
 MODEL = ModelConfig(window=4, channels=2, image_height=H, image_width=W, hidden=12, message=5, classes=6, conv1=4, conv2=4)
@@ -263,10 +264,30 @@ def test_gather_rows_equals_index_select_in_value_and_gradient():
     assert not g_got[[2, 4, 5]].any() and g_got[3].abs().sum() > 0  # rows never gathered get none
 
 
-@pytest.mark.parametrize("decide", [False, True])
-def test_an_agents_seen_percepts_are_every_rows_percepts_over_the_steps(decide):
+def test_blank_keys_alias_exactly_the_windows_that_are_blank_in_several_images():
+    from agents.perception import blank_keys
+
+    g = torch.Generator().manual_seed(3)
+    B, f = 4, MODEL.window
+    images = blanked(torch.rand(B, MODEL.channels, H, W, generator=g), g)
+    alias = blank_keys(images, f)
+    P, wide = (H - f + 1) * (W - f + 1), W - f + 1
+    firsts = {}
+    for key in range(B * P):
+        image, y, x = key // P, key % P // wide, key % P % wide
+        firsts.setdefault(window_class(images, image, y, x, f), key)  # keys ascend: the first image's key wins
+    want = torch.tensor([firsts[window_class(images, k // P, k % P // wide, k % P % wide, f)] for k in range(B * P)])
+    assert alias is not None and torch.equal(alias, want)
+    assert 0 < int((alias != torch.arange(B * P)).sum()) < B * P // 2  # some windows share a key, most keep their own
+    assert blank_keys(torch.rand(B, MODEL.channels, H, W, generator=g), f) is None  # nothing blank twice: no map
+    assert blank_keys(images[:1], f) is None
+
+
+@pytest.mark.parametrize("decide,blank", [(False, False), (True, False), (True, True)])
+def test_an_agents_seen_percepts_are_every_rows_percepts_over_the_steps(decide, blank):
     """agents/perception.SeenPercepts, fed a batch's steps one after another, returns each row's percept as
-    perceiving it alone would, and perceives a window only the first time any row of any step is at it."""
+    perceiving it alone would, and perceives a window only the first time any row of any step is at it (or,
+    for a blank window, at that pose in any image)."""
     from agents.perception import SeenPercepts
 
     torch.manual_seed(0)
@@ -274,16 +295,21 @@ def test_an_agents_seen_percepts_are_every_rows_percepts_over_the_steps(decide):
     g = torch.Generator().manual_seed(6)
     B, rows, steps = 3, 40, 5
     images = torch.rand(B, MODEL.channels, H, W, generator=g)
+    if blank:
+        images = blanked(images, g)
     index = torch.randint(0, B, (rows,), generator=g)
     pose = world.initial_poses("random", rows, 1, H, W, MODEL.window, g).view(rows, 2)
     seen = SeenPercepts(net, images, MODEL.window, steps * rows, decide)
-    perceived, known = [], set()
+    assert (seen.alias is not None) == blank
+    perceived, known, pairs = [], set(), set()
     hook = net.features.register_forward_hook(lambda m, args, out: perceived.append(out.shape[0]))
     try:
         with torch.inference_mode():
             for t in range(steps):
                 got = seen(index, pose)
-                new = set(zip(index.tolist(), pose[:, 0].tolist(), pose[:, 1].tolist())) - known
+                at = list(zip(index.tolist(), pose[:, 0].tolist(), pose[:, 1].tolist()))
+                pairs |= set(at)
+                new = {window_class(images, *row, MODEL.window) for row in at} - known
                 known |= new
                 assert perceived == ([len(new)] if new else []), t  # only the windows no earlier step saw
                 obs = world.observe(images, index, pose, MODEL.window)
@@ -294,3 +320,4 @@ def test_an_agents_seen_percepts_are_every_rows_percepts_over_the_steps(decide):
     finally:
         hook.remove()
     assert seen.size == len(known) < steps * rows
+    assert (len(known) < len(pairs)) == blank  # blank windows of several images perceived once
