@@ -34,12 +34,17 @@ def _sums(out: str, private_shm: bool) -> None:
     gloo = Group(group.rank, group.size)
     got: dict = {"host": group.host is not None}
     if group.host is not None:
+        import time
+
         vectors = []
         for k in range(5):  # more calls than buffers: the two buffers alternate
+            if k % 2 == group.rank:
+                time.sleep(0.05)  # this process writes its row late: the other must wait for it, not read the old one
             v = torch.arange(7, dtype=torch.float32) * (k + 1) + 100 * group.rank
             group.host.row(7).copy_(v)
             vectors.append(group.host.sum())
         got["vectors"] = vectors
+        got["posted"] = None if group.host.posted is None else group.host.posted.tolist()
         group.host.row(3).copy_(torch.full((3,), 1.0 + group.rank))  # another size: a new buffer
         got["resized"] = group.host.sum()
     for name, g in (("grads_host", group), ("grads_gloo", gloo)):
@@ -79,6 +84,9 @@ def test_processes_of_one_host_sum_through_shared_memory(runs):
         want = torch.arange(7, dtype=torch.float32) * (k + 1) * 2 + 100
         assert torch.equal(got[0]["vectors"][k], want) and torch.equal(got[1]["vectors"][k], want)
     assert torch.equal(got[0]["resized"], torch.full((3,), 3.0)) and torch.equal(got[1]["resized"], torch.full((3,), 3.0))
+    if host_sum.IN_ORDER_STORES:  # the barrier went through the shared counters: each saw both post five sums
+        for rank in range(2):  # (the other may already have posted the sixth)
+            assert got[rank]["posted"][rank] == 5 and got[rank]["posted"][1 - rank] in (5, 6)
     a, b = _params(0), _params(1)
     for rank in range(2):
         host, gloo = got[rank]["grads_host"], got[rank]["grads_gloo"]
@@ -117,3 +125,20 @@ def test_one_process_sums_to_its_own_rows_and_leaves_no_file(tmp_path):
     finally:
         dist.destroy_process_group()
     assert set(host_sum.SHM.glob("maic-sum-*")) == before  # the buffers and the probe are unlinked
+
+
+def test_a_wait_for_the_rows_ends_when_every_process_posted_and_names_the_one_that_never_does():
+    """learner/host_sum.wait_for_all, the barrier of the shared-memory sum, with a thread standing in for the
+    other process: it returns once the late slot is posted (not before), and times out naming a missing one."""
+    import threading
+    import time
+
+    posted = torch.tensor([3, 2])
+    late = threading.Timer(0.05, lambda: posted.__setitem__(1, 3))
+    start = time.perf_counter()
+    late.start()
+    host_sum.wait_for_all(posted, 3)
+    assert time.perf_counter() - start >= 0.045 and posted.tolist() == [3, 3]
+    host_sum.wait_for_all(posted, 2)  # already there: no wait
+    with pytest.raises(RuntimeError, match=r"gradient sum 4: process\(es\) \[0, 1\] of 2 did not arrive within 0 s"):
+        host_sum.wait_for_all(posted, 4, timeout=0.02)
