@@ -74,8 +74,7 @@ def run_episodes(
     waited = 0.0
 
     # rollouts of one image revisit windows (all of them at step 0, and walks cross): each distinct one perceived
-    # once over the batch's steps, without the trainer's sharing of uniform windows across images (at an agent's
-    # B·R rows its bookkeeping costs more than its few merges save: docs/SWARM.md)
+    # once over the batch's steps, and a blank window once per pose across the images (agents/perception.py)
     seen = SeenPercepts(net, images, f, T * G, decide) if R > 1 else None
 
     def perceive(pose: torch.Tensor) -> torch.Tensor:

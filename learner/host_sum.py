@@ -105,13 +105,14 @@ class HostSum:
         self.maps += 1
         self.buffers = torch.from_file(str(path), shared=True, size=2 * self.size * numel).view(2, self.size, numel)
         self.numel = numel
-        posted = SHM / f"{self.name}-posted"
-        if self.posted is None and IN_ORDER_STORES:
+        posted = SHM / f"{self.name}-posted" if self.posted is None and IN_ORDER_STORES else None  # mapped once
+        if posted is not None:
             self.posted = torch.from_file(str(posted), shared=True, size=self.size, dtype=torch.int64)  # zeros
         dist.barrier()
         if self.rank == 0:
             path.unlink(missing_ok=True)  # the mappings stay valid; no file outlives the run
-            posted.unlink(missing_ok=True)
+            if posted is not None:
+                posted.unlink(missing_ok=True)
 
     def row(self, numel: int) -> torch.Tensor:
         """This process's row of the next sum's buffer: write the vector here, then call sum()."""
