@@ -169,3 +169,34 @@ def test_agent_loop_times_an_agent_with_and_without_shared_percepts(mnist_dir, m
     assert [r["policy"] for r in rows] == ["sample", "greedy"] and all(r["rows"] == 12 for r in rows)
     assert all(len(r["ms_per_batch"]) == 3 and t > 0 for r in rows for t in r["ms_per_batch"].values())
     assert episode.SeenPercepts is real  # the loop is left as it was
+
+
+def test_stage2_course_converts_the_plain_weights_back_exactly():
+    import torch
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import plain_reference as plain
+    from agents.config import ModelConfig
+    from agents.net import AgentNet
+    from stage2_course import as_maic
+    from train_throughput import plain_state
+
+    torch.manual_seed(3)
+    net = AgentNet(ModelConfig())
+    twin = plain.PlainAgent(4)
+    twin.load_state_dict(plain_state(net))
+    back = as_maic(twin, net)
+    assert back.state_dict().keys() == net.state_dict().keys()
+    for name, value in net.state_dict().items():
+        assert torch.equal(back.state_dict()[name], value), name
+
+
+@pytest.mark.slow
+def test_stage2_course_trains_both_copies_from_one_checkpoint(mnist_dir, tmp_path):
+    row = _run("stage2_course.py", "--init", "models/mnist-f4t7.pt", "--data-dir", str(mnist_dir), "--epochs", "0.0005",
+               "--test-images", "40", "--reward", "ce", "--baseline", "--policy-trains", "all", "--plot", str(tmp_path / "ms.png"))
+    assert (tmp_path / "ms.png").read_bytes()[:4] == b"\x89PNG"
+    assert row["updates"] == 7 and row["policy_trains"] == "all" and row["baseline"] and row["batch_size"] == 4
+    assert row["maic_s"] > 0 and row["plain_s"] > 0 and len(row["speedup_by_tenth"]) == 7  # 7 updates: tenths of one
+    assert row["speedup_over_plain"] == pytest.approx(row["plain_s"] / row["maic_s"], rel=0.1)
+    assert all(0 <= a <= 1 for a in row["greedy_accuracy"].values()) and set(row["loss_last_tenth"]) == {"maic", "plain"}

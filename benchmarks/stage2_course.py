@@ -1,0 +1,172 @@
+"""Stage 2 as a recipe runs it: maic's update and the plain one alternated over whole epochs of MNIST.
+
+paired_updates.py times 40 updates from one set of weights. A recipe's stage 2 changes speed as it runs: it
+starts from a policy that has not trained, whose rollouts of an image part at the first move, and within an
+epoch has a confident one, whose rollouts stay together and are stepped once (learner/branches.py). Here both
+updates start from one checkpoint (the recipe's stage-1 end), see the same batches of MNIST's training split
+in the same order, each trains its own copy of the weights at the policy's rate, and each update is timed by
+this process's CPU clock; the ratio of the summed times is what a user waiting for stage 2 sees. Both copies
+are then evaluated greedily by maic's evaluator (the plain one's weights converted back), which shows that
+the two trained alike. Prints one JSON line; `--plot` draws ms per update over the run.
+
+    maic train --agents 2 --window 4 --horizon 7 --reward ce --baseline --rollouts 4 --epochs-walk 2 \\
+        --epochs-policy 0 --lr 3e-3 --lr-schedule cosine --threads 2 --out runs/walk   # the 5-minute recipe's stage 1
+    PYTHONPATH=benchmarks python benchmarks/stage2_course.py --init runs/walk/last.pt --rollouts 4 \\
+        --batch-size 32 --threads 1 --reward ce --baseline --lr-policy 2e-3 [--policy-trains all] --epochs 1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from agents import world
+from agents.data import load_configured
+from agents.draws import batch_draws
+from agents.net import AgentNet
+from deploy.flags import add_config_flags, config_from_args
+from learner.config import TrainConfig
+from learner.evaluate import evaluate
+from learner.loss import generalized_pg_loss, reward
+from learner.rollout import rollout
+from learner.schedule import learning_rate
+from learner.train import make_optimizer
+from train_throughput import OPTIONS, _mnist_train, plain_state, trained_net
+
+
+def maic_step(cfg, net: AgentNet):
+    """learner/train.py's stage-2 update (rollout, loss, Adam) on a given batch, with the schedule's draws."""
+    opt = make_optimizer(net, 2, cfg)
+    wcfg, mix = cfg.world_config(), cfg.load_graph().mix_matrix()
+    B, R, N, T = cfg.batch_size, cfg.rollouts, cfg.agents, cfg.horizon
+    slots = iter(range(1 << 62))
+
+    def update(images: torch.Tensor, labels: torch.Tensor, gen: torch.Generator) -> float:
+        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)
+        noise = batch_draws("sample", cfg.seed, next(slots), N, T - 1, B, R, net.cfg.actions, "cpu")
+        out = rollout(net, images, p0, mix, wcfg, "sample", noise=noise)
+        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, cfg.reward), cfg.baseline)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    return update, opt
+
+
+def plain_step(cfg, start: AgentNet):
+    """benchmarks/plain_reference.py's update from `start`'s weights, its Adam at the policy's rate."""
+    import plain_reference as plain
+
+    net, opt = plain.make(cfg.window, 2, cfg.lr_policy, cfg.policy_trains, hidden=cfg.hidden, message=cfg.message,
+                          conv1=cfg.conv1, conv2=cfg.conv2)
+    with torch.no_grad():
+        for name, value in plain_state(start).items():  # in place: the optimizer holds these parameters
+            net.state_dict()[name].copy_(value)
+    mix, wcfg = cfg.load_graph().mix_matrix(), cfg.world_config()
+    B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
+
+    def update(images: torch.Tensor, labels: torch.Tensor, gen: torch.Generator) -> float:
+        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)
+        return plain.update(net, opt, images, labels, p0, mix, cfg.horizon, cfg.window, 2, gen, cfg.reward, cfg.baseline)
+
+    return update, net, opt
+
+
+def as_maic(plain_net, like: AgentNet) -> AgentNet:
+    """The plain network's weights in maic's layout (plain_state's inverse), for maic's evaluator."""
+    net = AgentNet(like.cfg)
+    cells = ("belief", "decision")
+    net.load_state_dict({k: v for k, v in plain_net.state_dict().items() if k.split(".")[0] not in cells}, strict=False)
+    for name in cells:
+        getattr(net, name).load_lstm_cell(getattr(plain_net, name))
+    return net
+
+
+def plot(path: str, ms: dict[str, list[float]], per: int, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, values in ms.items():
+        medians = [statistics.median(values[i : i + per]) for i in range(0, len(values), per)]
+        ax.plot([i + per / 2 for i in range(0, len(values), per)], medians, label=name)
+    ax.set_xlabel("update of stage 2")
+    ax.set_ylabel(f"ms per update (median of {per}, CPU clock)")
+    ax.set_ylim(bottom=0)
+    ax.set_title(title, fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    # long because: one alternation loop, its checks and its report read best as one piece
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_flags(parser, only=OPTIONS + ("lr_policy", "lr_schedule", "baseline"))
+    parser.add_argument("--init", required=True, metavar="CHECKPOINT", help="the recipe's stage-1 checkpoint")
+    parser.add_argument("--epochs", type=float, default=1.0, help="epochs of MNIST's training split (fractions allowed)")
+    parser.add_argument("--test-images", type=int, default=2000, help="test images each trained copy is evaluated on")
+    parser.add_argument("--plot", default="", metavar="PNG", help="draw ms per update over the run")
+    args = parser.parse_args()
+    # stage 2 alone, --epochs of it: --lr-schedule decays --lr-policy per epoch as the recipe does (learner/schedule.py)
+    cfg = replace(config_from_args(args), epochs_walk=0, epochs_policy=math.ceil(args.epochs))
+    torch.set_num_threads(max(1, cfg.threads or 1))
+    start = trained_net(args.init)
+    train = _mnist_train(cfg.data_dir)
+    net = AgentNet(start.cfg)
+    net.load_state_dict(start.state_dict())
+    runs, opts = {}, {}
+    runs["maic"], opts["maic"] = maic_step(cfg, net)
+    runs["plain"], plain_net, opts["plain"] = plain_step(cfg, start)
+    shuffle = torch.Generator().manual_seed(cfg.seed)
+    orders = [torch.randperm(len(train.labels), generator=shuffle) for _ in range(cfg.epochs_policy)]  # one per epoch
+    per_epoch = len(train.labels) // cfg.batch_size
+    updates = int(args.epochs * per_epoch)
+    gens = {name: torch.Generator().manual_seed(cfg.seed) for name in runs}
+    ms: dict[str, list[float]] = {name: [] for name in runs}
+    losses: dict[str, list[float]] = {name: [] for name in runs}
+    for u in range(updates):
+        epoch, within = divmod(u, per_epoch)
+        pick = orders[epoch][within * cfg.batch_size:][: cfg.batch_size]
+        images, labels = train.images[pick], train.labels[pick]
+        for opt in opts.values():
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(cfg, epoch)
+        for name, update in runs.items():
+            t = time.process_time()
+            losses[name].append(update(images, labels, gens[name]))
+            ms[name].append((time.process_time() - t) * 1e3)
+    test_set = load_configured(TrainConfig(dataset="mnist", data_dir=cfg.data_dir), False).subset(args.test_images)
+    mix = cfg.load_graph().mix_matrix()
+    accuracy = {name: evaluate(model, test_set.images, test_set.labels, mix, cfg.world_config(), cfg.agents).accuracy
+                for name, model in (("maic", net), ("plain", as_maic(plain_net, start)))}
+    tenth = max(1, len(ms["maic"]) // 10)
+    if args.plot:
+        ratio = sum(ms["plain"]) / sum(ms["maic"])
+        plot(args.plot, ms, tenth, f"stage 2 (--policy-trains {cfg.policy_trains}) from {Path(args.init).name}, batch "
+                                   f"{cfg.batch_size}, {torch.get_num_threads()} thread(s): maic {ratio:.2f}x the plain")
+    total = {name: sum(v) / 1e3 for name, v in ms.items()}
+    print(json.dumps({
+        "init": args.init, "policy_trains": cfg.policy_trains, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size,
+        "threads": torch.get_num_threads(), "lr_policy": cfg.lr_policy, "reward": cfg.reward, "baseline": cfg.baseline,
+        "updates": len(ms["maic"]), "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "maic_s": round(total["maic"], 3), "plain_s": round(total["plain"], 3),
+        "speedup_over_plain": round(total["plain"] / total["maic"], 3),
+        "speedup_by_tenth": [round(statistics.median(ms["plain"][i:i + tenth]) / statistics.median(ms["maic"][i:i + tenth]), 3)
+                             for i in range(0, len(ms["maic"]) - tenth + 1, tenth)],
+        "loss_last_tenth": {name: round(statistics.mean(v[-tenth:]), 4) for name, v in losses.items()},
+        "greedy_accuracy": {name: round(a, 4) for name, a in accuracy.items()},
+    }))
+
+
+if __name__ == "__main__":
+    main()
