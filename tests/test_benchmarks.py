@@ -200,3 +200,29 @@ def test_stage2_course_trains_both_copies_from_one_checkpoint(mnist_dir, tmp_pat
     assert row["maic_s"] > 0 and row["plain_s"] > 0 and len(row["speedup_by_tenth"]) == 7  # 7 updates: tenths of one
     assert row["speedup_over_plain"] == pytest.approx(row["plain_s"] / row["maic_s"], rel=0.1)
     assert all(0 <= a <= 1 for a in row["greedy_accuracy"].values()) and set(row["loss_last_tenth"]) == {"maic", "plain"}
+
+
+def test_matmul_floor_counts_products_by_shape_and_layout():
+    import torch
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from matmul_floor import Products, operand
+
+    a, b, c = torch.rand(5, 3), torch.rand(3, 4), torch.rand(4, 5)
+    with Products() as products:
+        a @ b
+        a @ b
+        torch.addmm(torch.zeros(3), c.t(), torch.rand(3, 4).t())  # both operands transposed in memory
+        torch.nn.functional.linear(a, torch.rand(4, 3))  # a weight (out, in): read transposed
+    assert products.calls == {((5, 3), (3, 4), False, False): 2, ((5, 4), (4, 3), True, True): 1,
+                              ((5, 3), (3, 4), False, True): 1}
+    assert operand((5, 3), True).shape == (5, 3) and operand((5, 3), True).stride() == (1, 5)
+
+
+@pytest.mark.slow
+def test_matmul_floor_reports_both_updates():
+    row = _run("matmul_floor.py", "--stage", "1")
+    assert row["stage"] == 1 and row["batch_size"] == 4
+    for name in ("maic", "plain"):
+        assert row[f"{name}_products"] > 0 and row[f"{name}_floor_ms"] > 0 and row[f"{name}_matmul_mflop"] > 0
+        assert row[f"{name}_gflop_s"] == pytest.approx(row[f"{name}_matmul_mflop"] / row[f"{name}_floor_ms"], rel=0.05)
