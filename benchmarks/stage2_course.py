@@ -5,9 +5,9 @@ starts from a policy that has not trained, whose rollouts of an image part at th
 epoch has a confident one, whose rollouts stay together and are stepped once (learner/branches.py). Here both
 updates start from one checkpoint (the recipe's stage-1 end), see the same batches of MNIST's training split
 in the same order, each trains its own copy of the weights at the policy's rate, and each update is timed by
-this process's CPU clock; the ratio of the summed times is what a user waiting for stage 2 sees. Both copies
-are then evaluated greedily by maic's evaluator (the plain one's weights converted back), which shows that
-the two trained alike. Prints one JSON line; `--plot` draws ms per update over the run.
+this process's CPU clock (`--clock wall`: the wall clock); the ratio of the summed times is what a user waiting
+for stage 2 sees. Both copies are then evaluated greedily by maic's evaluator (the plain one's weights converted
+back), which shows that the two trained alike. Prints one JSON line; `--plot` draws ms per update over the run.
 
     maic train --agents 2 --window 4 --horizon 7 --reward ce --baseline --rollouts 4 --epochs-walk 2 \\
         --epochs-policy 0 --lr 3e-3 --lr-schedule cosine --threads 2 --out runs/walk   # the 5-minute recipe's stage 1
@@ -100,7 +100,7 @@ def plot(path: str, ms: dict[str, list[float]], per: int, title: str) -> None:
         medians = [statistics.median(values[i : i + per]) for i in range(0, len(values), per)]
         ax.plot([i + per / 2 for i in range(0, len(values), per)], medians, label=name)
     ax.set_xlabel("update of stage 2")
-    ax.set_ylabel(f"ms per update (median of {per}, CPU clock)")
+    ax.set_ylabel(f"ms per update (median of {per})")
     ax.set_ylim(bottom=0)
     ax.set_title(title, fontsize=9)
     ax.legend()
@@ -116,10 +116,13 @@ def main() -> None:
     parser.add_argument("--epochs", type=float, default=1.0, help="epochs of MNIST's training split (fractions allowed)")
     parser.add_argument("--test-images", type=int, default=2000, help="test images each trained copy is evaluated on")
     parser.add_argument("--plot", default="", metavar="PNG", help="draw ms per update over the run")
+    parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                        help="time updates by this process's CPU time (with more threads, all of theirs) or the wall clock")
     args = parser.parse_args()
     # stage 2 alone, --epochs of it: --lr-schedule decays --lr-policy per epoch as the recipe does (learner/schedule.py)
     cfg = replace(config_from_args(args), epochs_walk=0, epochs_policy=math.ceil(args.epochs))
     torch.set_num_threads(max(1, cfg.threads or 1))
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     start = trained_net(args.init)
     train = _mnist_train(cfg.data_dir)
     net = AgentNet(start.cfg)
@@ -142,9 +145,9 @@ def main() -> None:
             for group in opt.param_groups:
                 group["lr"] = learning_rate(cfg, epoch)
         for name, update in runs.items():
-            t = time.process_time()
+            t = clock()
             losses[name].append(update(images, labels, gens[name]))
-            ms[name].append((time.process_time() - t) * 1e3)
+            ms[name].append((clock() - t) * 1e3)
     test_set = load_configured(TrainConfig(dataset="mnist", data_dir=cfg.data_dir), False).subset(args.test_images)
     mix = cfg.load_graph().mix_matrix()
     accuracy = {name: evaluate(model, test_set.images, test_set.labels, mix, cfg.world_config(), cfg.agents).accuracy
@@ -157,7 +160,7 @@ def main() -> None:
     total = {name: sum(v) / 1e3 for name, v in ms.items()}
     print(json.dumps({
         "init": args.init, "policy_trains": cfg.policy_trains, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size,
-        "threads": torch.get_num_threads(), "lr_policy": cfg.lr_policy, "reward": cfg.reward, "baseline": cfg.baseline,
+        "threads": torch.get_num_threads(), "clock": args.clock, "lr_policy": cfg.lr_policy, "reward": cfg.reward, "baseline": cfg.baseline,
         "updates": len(ms["maic"]), "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "maic_s": round(total["maic"], 3), "plain_s": round(total["plain"], 3),
         "speedup_over_plain": round(total["plain"] / total["maic"], 3),

@@ -196,7 +196,7 @@ def test_stage2_course_trains_both_copies_from_one_checkpoint(mnist_dir, tmp_pat
     row = _run("stage2_course.py", "--init", "models/mnist-f4t7.pt", "--data-dir", str(mnist_dir), "--epochs", "0.0005",
                "--test-images", "40", "--reward", "ce", "--baseline", "--policy-trains", "all", "--plot", str(tmp_path / "ms.png"))
     assert (tmp_path / "ms.png").read_bytes()[:4] == b"\x89PNG"
-    assert row["updates"] == 7 and row["policy_trains"] == "all" and row["baseline"] and row["batch_size"] == 4
+    assert row["updates"] == 7 and row["clock"] == "cpu" and row["policy_trains"] == "all" and row["baseline"] and row["batch_size"] == 4
     assert row["maic_s"] > 0 and row["plain_s"] > 0 and len(row["speedup_by_tenth"]) == 7  # 7 updates: tenths of one
     assert row["speedup_over_plain"] == pytest.approx(row["plain_s"] / row["maic_s"], rel=0.1)
     assert all(0 <= a <= 1 for a in row["greedy_accuracy"].values()) and set(row["loss_last_tenth"]) == {"maic", "plain"}
