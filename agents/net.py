@@ -65,9 +65,12 @@ class GatedCell(nn.Module):
         """One update given pre = percept_weight·[b, λ] + bias (rows, 4n)."""
         n = h.shape[1]
         gates = torch.addmm(pre, torch.cat([dbar, h], dim=1), self.recurrent_weight.t())
-        ifo = torch.sigmoid(gates[:, : 3 * n])
-        c = ifo[:, n : 2 * n] * c + ifo[:, :n] * torch.tanh(gates[:, 3 * n :])
-        return ifo[:, 2 * n :] * torch.tanh(c), c
+        # split and chunk, not slices: their backward is one cat of the parts' gradients, where each slice's
+        # backward zero-fills a gradient of the whole and copies its part in (0.5 ms of an eager stage-1 update)
+        ifo, g = gates.split((3 * n, n), dim=1)
+        i, f, o = torch.sigmoid(ifo).chunk(3, dim=1)
+        c = f * c + i * torch.tanh(g)
+        return o * torch.tanh(c), c
 
 
 class WindowConv2d(nn.Conv2d):
