@@ -28,65 +28,27 @@ import torch
 
 from agents import world
 from agents.data import load_configured
-from agents.draws import batch_draws
 from agents.net import AgentNet
 from deploy.flags import add_config_flags, config_from_args
 from learner.config import TrainConfig
 from learner.evaluate import evaluate
-from learner.loss import generalized_pg_loss, reward
-from learner.rollout import rollout
 from learner.schedule import learning_rate
 from learner.train import make_optimizer
-from train_throughput import OPTIONS, _mnist_train, plain_state, trained_net
+from train_throughput import OPTIONS, as_maic, maic_step, mnist_train, plain_net, trained_net
 
 
-def maic_step(cfg, net: AgentNet):
-    """learner/train.py's stage-2 update (rollout, loss, Adam) on a given batch, with the schedule's draws."""
-    opt = make_optimizer(net, 2, cfg)
-    wcfg, mix = cfg.world_config(), cfg.load_graph().mix_matrix()
-    B, R, N, T = cfg.batch_size, cfg.rollouts, cfg.agents, cfg.horizon
-    slots = iter(range(1 << 62))
-
-    def update(images: torch.Tensor, labels: torch.Tensor, gen: torch.Generator) -> float:
-        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)
-        noise = batch_draws("sample", cfg.seed, next(slots), N, T - 1, B, R, net.cfg.actions, "cpu")
-        out = rollout(net, images, p0, mix, wcfg, "sample", noise=noise)
-        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, cfg.reward), cfg.baseline)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return loss.item()
-
-    return update, opt
-
-
-def plain_step(cfg, start: AgentNet):
-    """benchmarks/plain_reference.py's update from `start`'s weights, its Adam at the policy's rate."""
+def plain_step(cfg, start: AgentNet, mix: torch.Tensor):
+    """benchmarks/plain_reference.py's update on a given batch, from `start`'s weights, its Adam at the policy's rate."""
     import plain_reference as plain
 
-    net, opt = plain.make(cfg.window, 2, cfg.lr_policy, cfg.policy_trains, hidden=cfg.hidden, message=cfg.message,
-                          conv1=cfg.conv1, conv2=cfg.conv2)
-    with torch.no_grad():
-        for name, value in plain_state(start).items():  # in place: the optimizer holds these parameters
-            net.state_dict()[name].copy_(value)
-    mix, wcfg = cfg.load_graph().mix_matrix(), cfg.world_config()
-    B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
+    net, opt = plain_net(cfg, 2, cfg.lr_policy, start)
+    B, R, N, layout = cfg.batch_size, cfg.rollouts, cfg.agents, cfg.world_config().layout
 
     def update(images: torch.Tensor, labels: torch.Tensor, gen: torch.Generator) -> float:
-        p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)
+        p0 = world.initial_poses(layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)
         return plain.update(net, opt, images, labels, p0, mix, cfg.horizon, cfg.window, 2, gen, cfg.reward, cfg.baseline)
 
     return update, net, opt
-
-
-def as_maic(plain_net, like: AgentNet) -> AgentNet:
-    """The plain network's weights in maic's layout (plain_state's inverse), for maic's evaluator."""
-    net = AgentNet(like.cfg)
-    cells = ("belief", "decision")
-    net.load_state_dict({k: v for k, v in plain_net.state_dict().items() if k.split(".")[0] not in cells}, strict=False)
-    for name in cells:
-        getattr(net, name).load_lstm_cell(getattr(plain_net, name))
-    return net
 
 
 def plot(path: str, ms: dict[str, list[float]], per: int, title: str) -> None:
@@ -124,12 +86,14 @@ def main() -> None:
     torch.set_num_threads(max(1, cfg.threads or 1))
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     start = trained_net(args.init)
-    train = _mnist_train(cfg.data_dir)
+    train = mnist_train(cfg.data_dir)
     net = AgentNet(start.cfg)
     net.load_state_dict(start.state_dict())
-    runs, opts = {}, {}
-    runs["maic"], opts["maic"] = maic_step(cfg, net)
-    runs["plain"], plain_net, opts["plain"] = plain_step(cfg, start)
+    mix = cfg.load_graph().mix_matrix()
+    opts = {"maic": make_optimizer(net, 2, cfg)}
+    maic = maic_step(cfg, net, opts["maic"], 2, mix)
+    runs = {"maic": lambda images, labels, gen: maic(images, labels, gen).item()}
+    runs["plain"], plain, opts["plain"] = plain_step(cfg, start, mix)
     shuffle = torch.Generator().manual_seed(cfg.seed)
     orders = [torch.randperm(len(train.labels), generator=shuffle) for _ in range(cfg.epochs_policy)]  # one per epoch
     per_epoch = len(train.labels) // cfg.batch_size
@@ -149,9 +113,8 @@ def main() -> None:
             losses[name].append(update(images, labels, gens[name]))
             ms[name].append((clock() - t) * 1e3)
     test_set = load_configured(TrainConfig(dataset="mnist", data_dir=cfg.data_dir), False).subset(args.test_images)
-    mix = cfg.load_graph().mix_matrix()
     accuracy = {name: evaluate(model, test_set.images, test_set.labels, mix, cfg.world_config(), cfg.agents).accuracy
-                for name, model in (("maic", net), ("plain", as_maic(plain_net, start)))}
+                for name, model in (("maic", net), ("plain", as_maic(plain, start)))}
     tenth = max(1, len(ms["maic"]) // 10)
     if args.plot:
         ratio = sum(ms["plain"]) / sum(ms["maic"])

@@ -81,7 +81,7 @@ IMAGES = ("random", "mnist")
 
 
 @functools.lru_cache(maxsize=1)
-def _mnist_train(data_dir: str) -> ImageSet:
+def mnist_train(data_dir: str) -> ImageSet:
     """MNIST's training split, read once per process (maic's and the plain update's images both come from it)."""
     return load_configured(TrainConfig(dataset="mnist", data_dir=data_dir), True)
 
@@ -94,7 +94,7 @@ def image_set(kind: str, count: int, gen: torch.Generator, cfg=None) -> ImageSet
         return ImageSet(torch.rand(count, 1, 28, 28, generator=gen), torch.randint(0, 10, (count,), generator=gen), 10, "random")
     if kind != "mnist":
         raise ValueError(f"--images {kind!r}: one of {IMAGES}")
-    full = _mnist_train(getattr(cfg, "data_dir", ""))
+    full = mnist_train(getattr(cfg, "data_dir", ""))
     pick = torch.randperm(len(full.labels), generator=gen)[:count]
     return ImageSet(full.images[pick], full.labels[pick], full.classes, "mnist")
 
@@ -115,41 +115,76 @@ def plain_state(net: AgentNet) -> dict[str, torch.Tensor]:
     return state
 
 
-def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random", init: str = ""):
-    """maic's own update (learner/train.py's operations) on this process's share of a batch; `init`: start from the
-    weights of that checkpoint instead of fresh ones."""
-    gen = torch.Generator().manual_seed(0)
-    fake = image_set(images, cfg.batch_size * 4, gen, cfg)
-    run = prepare(cfg, fake, fake)
-    net, wcfg = run.net, cfg.world_config()
-    if init:
-        net.load_state_dict(trained_net(init).state_dict())
-    opt = make_optimizer(net, stage, cfg)
+def as_maic(plain_net, like: AgentNet) -> AgentNet:
+    """A plain_reference network's weights in maic's layout (plain_state's inverse), in a net of `like`'s sizes."""
+    net = AgentNet(like.cfg)
+    cells = ("belief", "decision")
+    net.load_state_dict({k: v for k, v in plain_net.state_dict().items() if k.split(".")[0] not in cells}, strict=False)
+    for name in cells:
+        getattr(net, name).load_lstm_cell(getattr(plain_net, name))
+    return net
+
+
+def maic_step(cfg, net: AgentNet, opt, stage: int, mix: torch.Tensor, group: Group = SINGLE):
+    """learner/train.py's update (rollout with the schedule's draws, loss, gradient sum, Adam) as a function of
+    this process's share of a batch's images and labels and of the generator its initial poses come from; it
+    returns the loss (not as a float: on CUDA .item() would wait for the kernels)."""
     trained = [p for p in net.parameters() if p.requires_grad]
     policy = "uniform" if stage == 1 else "sample"
-    B, R, N = cfg.batch_size, cfg.rollouts, cfg.agents
+    wcfg = cfg.world_config()
+    B, R, N, T = cfg.batch_size, cfg.rollouts, cfg.agents, cfg.horizon
     mine = group.share(B)
-
-    images, labels = fake.images.to(cfg.device), fake.labels.to(cfg.device)
     slot = iter(range(1 << 62))  # the schedule's slots: each update draws its batch's moves per agent as training does
 
-    T = wcfg.horizon
-
-    def update() -> None:
-        idx = torch.randint(0, len(fake), (B,), generator=gen)[mine].to(cfg.device)
+    def step(images: torch.Tensor, labels: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         p0 = world.initial_poses(wcfg.layout, B * R, N, 28, 28, cfg.window, gen).view(B, R, N, 2)[mine].to(cfg.device)
         # the batch's draws as learner/train.py makes them: the walk's moves, or the uniforms whose CDF inversion samples π
         draws = batch_draws(policy, cfg.seed, next(slot), N, T - 1, B, R, net.cfg.actions, cfg.device)[:, mine]
         acts = draws if policy == "uniform" else None
         noise = draws if policy == "sample" else None
-        out = rollout(net, images[idx], p0, run.mix, wcfg, policy, actions=acts, noise=noise, compile=cfg.compile)
-        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels[idx], cfg.reward), cfg.baseline)
+        out = rollout(net, images, p0, mix, wcfg, policy, actions=acts, noise=noise, compile=cfg.compile)
+        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, cfg.reward), cfg.baseline)
         opt.zero_grad(set_to_none=True)
-        (loss * (len(idx) / B)).backward()
+        (loss * (len(images) / B)).backward()
         group.sum_gradients(trained)
         opt.step()
+        return loss
+
+    return step
+
+
+def maic_update(cfg, stage: int, group: Group = SINGLE, images: str = "random", init: str = ""):
+    """maic's own update (maic_step) on this process's share of a batch drawn from --batch-size × 4 images; `init`:
+    start from the weights of that checkpoint instead of fresh ones."""
+    gen = torch.Generator().manual_seed(0)
+    fake = image_set(images, cfg.batch_size * 4, gen, cfg)
+    run = prepare(cfg, fake, fake)
+    net = run.net
+    if init:
+        net.load_state_dict(trained_net(init).state_dict())
+    step = maic_step(cfg, net, make_optimizer(net, stage, cfg), stage, run.mix, group)
+    mine = group.share(cfg.batch_size)
+    images, labels = fake.images.to(cfg.device), fake.labels.to(cfg.device)
+
+    def update() -> None:
+        idx = torch.randint(0, len(fake), (cfg.batch_size,), generator=gen)[mine].to(cfg.device)
+        step(images[idx], labels[idx], gen)
 
     return update
+
+
+def plain_net(cfg, stage: int, lr: float, start: AgentNet | None = None):
+    """A plain_reference network and its fused Adam at `lr`, for the stage, with `start`'s weights if given."""
+    import plain_reference as plain
+
+    net, opt = plain.make(cfg.window, stage, lr, cfg.policy_trains, hidden=cfg.hidden, message=cfg.message,
+                          conv1=cfg.conv1, conv2=cfg.conv2)
+    if start is not None:
+        state = plain_state(start)
+        with torch.no_grad():
+            for name, value in net.state_dict().items():  # in place: the optimizer holds these parameters
+                value.copy_(state[name])
+    return net, opt
 
 
 def plain_update(cfg, stage: int, images: str = "random", init: str = ""):
@@ -157,13 +192,7 @@ def plain_update(cfg, stage: int, images: str = "random", init: str = ""):
     import plain_reference as plain
 
     gen = torch.Generator().manual_seed(0)
-    net, opt = plain.make(cfg.window, stage, cfg.lr, cfg.policy_trains, hidden=cfg.hidden, message=cfg.message,
-                          conv1=cfg.conv1, conv2=cfg.conv2)
-    if init:
-        state = plain_state(trained_net(init))
-        with torch.no_grad():
-            for name, value in net.state_dict().items():  # in place: the optimizer holds these parameters
-                value.copy_(state[name])
+    net, opt = plain_net(cfg, stage, cfg.lr, trained_net(init) if init else None)
     batch = image_set(images, cfg.batch_size, gen, cfg)
     images, labels = batch.images, batch.labels
     mix = cfg.load_graph().mix_matrix()  # the run's graph, as maic's update uses

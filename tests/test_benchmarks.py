@@ -178,8 +178,7 @@ def test_stage2_course_converts_the_plain_weights_back_exactly():
     import plain_reference as plain
     from agents.config import ModelConfig
     from agents.net import AgentNet
-    from stage2_course import as_maic
-    from train_throughput import plain_state
+    from train_throughput import as_maic, plain_state
 
     torch.manual_seed(3)
     net = AgentNet(ModelConfig())
