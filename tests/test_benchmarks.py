@@ -171,7 +171,7 @@ def test_agent_loop_times_an_agent_with_and_without_shared_percepts(mnist_dir, m
     assert episode.SeenPercepts is real  # the loop is left as it was
 
 
-def test_stage2_course_converts_the_plain_weights_back_exactly():
+def test_as_maic_inverts_plain_state_exactly():
     import torch
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
