@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+PRECISIONS = ("float32", "bfloat16")  # of an update's matrix products: agents/precision.py (torch-free here)
+
 
 class DictConfig:
     """to_dict/from_dict for the config dataclasses; from_dict ignores unknown keys, so a

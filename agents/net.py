@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from agents.config import ModelConfig
+from agents.precision import Float32
 
 # Which modules each training stage updates (stage 2 freezes everything but the decision modules).
 DECISION_MODULES = ("decision", "policy")
@@ -172,7 +173,7 @@ class ReLU(nn.ReLU):
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(inp, hidden), ReLU(), nn.Linear(hidden, out))
+    return Float32(nn.Linear(inp, hidden), ReLU(), nn.Linear(hidden, out))  # too small to gain from bfloat16
 
 
 class AgentNet(nn.Module):
@@ -189,8 +190,8 @@ class AgentNet(nn.Module):
             nn.Linear(cfg.conv2 * f * f, n),
             ReLU(),
         )
-        self.pose = nn.Sequential(nn.Linear(2, n), ReLU())
-        self.decoder = nn.Sequential(nn.Linear(cfg.message, n), ReLU())
+        self.pose = Float32(nn.Linear(2, n), ReLU())
+        self.decoder = Float32(nn.Linear(cfg.message, n), ReLU())
         self.belief = GatedCell(n)
         self.decision = GatedCell(n)
         self.message = _mlp(n, n, cfg.message)

@@ -16,6 +16,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from agents import precision
 from agents.net import PERCEPTION_MODULES, AgentNet
 from bus.wire import POLICIES
 
@@ -61,8 +62,18 @@ def perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool 
     cell's gates too. Only this part depends on the observation, so a driver that knows the poses
     in advance (random walks, replay) computes it for all T steps in one batch. `trains` is
     perception_trains(net) when the caller knows it (a scan of the parameters: a driver's time
-    loop asks once, not twice per step).
+    loop asks once, not twice per step). Under --precision bfloat16 the rows are padded to a bucket
+    (agents/precision.py) and the padding cut off again.
     """
+    rows, pad = len(obs), precision.padding(len(obs), obs.device)
+    if pad:
+        obs = torch.cat([obs, obs.new_zeros(pad, *obs.shape[1:])])
+        pose = torch.cat([pose, pose.new_zeros(pad, 2)])
+        return _perceive(net, obs, pose, decide, trains)[:rows]
+    return _perceive(net, obs, pose, decide, trains)
+
+
+def _perceive(net: AgentNet, obs: torch.Tensor, pose: torch.Tensor, decide: bool, trains: bool | None) -> torch.Tensor:
     b_lam = torch.cat([net.features(obs), net.pose(pose)], dim=1)
     if not decide:
         return F.linear(b_lam, net.belief.percept_weight, net.belief.bias)
@@ -82,7 +93,8 @@ def mix_messages(net: AgentNet, inbox: torch.Tensor, mix: torch.Tensor) -> torch
     decoded = net.decoder(inbox)  # (G, K, n)
     G, K, n = decoded.shape
     # one (L, K) @ (K, G·n) matmul: a broadcast (L, K) @ (G, K, n) runs G tiny bmm's, 2x slower
-    mixed = mix @ decoded.permute(1, 0, 2).reshape(K, G * n)  # (L, G·n)
+    with precision.float32(decoded.device):  # K = 2..N: bfloat16 would only add a cast
+        mixed = mix @ decoded.permute(1, 0, 2).reshape(K, G * n)  # (L, G·n)
     return mixed.view(-1, G, n).permute(1, 0, 2).reshape(-1, n)
 
 

@@ -21,6 +21,8 @@ import time
 
 import torch
 
+from agents.config import PRECISIONS
+from agents.precision import products
 from deploy.flags import add_config_flags, config_from_args
 from train_throughput import IMAGES, OPTIONS, maic_update, plain_update
 
@@ -39,12 +41,20 @@ def main() -> None:
                         help="start both from this checkpoint's weights (e.g. models/mnist-f4t7.pt: a trained policy)")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="time updates by the wall clock or by this process's CPU time (shared machines)")
+    parser.add_argument("--plain-precision", choices=PRECISIONS, default="float32",
+                        help="run the plain update's forward under this precision's autocast (agents/precision.products): "
+                             "what mixed precision alone gives a plain implementation")
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     cfg = config_from_args(args)
     torch.set_num_threads(max(1, cfg.threads or 1))
-    runs = {"maic": maic_update(cfg, args.stage, images=args.images, init=args.init),
-            "plain": plain_update(cfg, args.stage, args.images, args.init)}
+    plain = plain_update(cfg, args.stage, args.images, args.init)
+
+    def plain_at_its_precision() -> None:
+        with products(args.plain_precision, cfg.device):  # the whole update: the plain one is one call
+            plain()
+
+    runs = {"maic": maic_update(cfg, args.stage, images=args.images, init=args.init), "plain": plain_at_its_precision}
     for update in runs.values():  # warm-up
         for _ in range(3):
             update()
@@ -59,6 +69,7 @@ def main() -> None:
     print(json.dumps({
         "stage": args.stage, "agents": cfg.agents, "window": cfg.window, "horizon": cfg.horizon, "rollouts": cfg.rollouts,
         "batch_size": cfg.batch_size, "threads": torch.get_num_threads(), "policy_trains": cfg.policy_trains, "compile": cfg.compile,
+        "precision": cfg.precision, "plain_precision": args.plain_precision,
         "images": args.images, "init": args.init or None, "updates": args.updates, "clock": args.clock, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "maic_ms_median": round(med["maic"], 2), "plain_ms_median": round(med["plain"], 2),
         "maic_ms_p20": round(p20["maic"], 2), "plain_ms_p20": round(p20["plain"], 2),

@@ -41,9 +41,11 @@ from learner.launch import launch
 from learner.train import make_optimizer, prepare
 from agents.data import ImageSet, load_configured
 from agents.net import AgentNet
+from agents.precision import products
 
 OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_size", "layout", "hidden", "message",
-           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir", "gradient_sum", "compile")
+           "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir", "gradient_sum", "compile",
+           "precision")
 
 
 def device_sync(device: str):
@@ -142,8 +144,9 @@ def maic_step(cfg, net: AgentNet, opt, stage: int, mix: torch.Tensor, group: Gro
         draws = batch_draws(policy, cfg.seed, next(slot), N, T - 1, B, R, net.cfg.actions, cfg.device)[:, mine]
         acts = draws if policy == "uniform" else None
         noise = draws if policy == "sample" else None
-        out = rollout(net, images, p0, mix, wcfg, policy, actions=acts, noise=noise, compile=cfg.compile)
-        loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, cfg.reward), cfg.baseline)
+        with products(cfg.precision if stage == 1 else "float32", cfg.device):
+            out = rollout(net, images, p0, mix, wcfg, policy, actions=acts, noise=noise, compile=cfg.compile)
+            loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, cfg.reward), cfg.baseline)
         opt.zero_grad(set_to_none=True)
         (loss * (len(images) / B)).backward()
         group.sum_gradients(trained)
@@ -279,7 +282,7 @@ def main() -> None:
         "horizon": cfg.horizon, "rollouts": cfg.rollouts, "batch_size": cfg.batch_size, "conv": [cfg.conv1, cfg.conv2],
         "nproc": args.nproc, "gradient_sum": cfg.gradient_sum if args.nproc > 1 else None, "threads": threads,
         "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
-        "policy_trains": cfg.policy_trains, "compile": cfg.compile, "images": args.images, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "policy_trains": cfg.policy_trains, "compile": cfg.compile, "precision": cfg.precision, "images": args.images, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     if args.nproc > 1:
         import multiprocessing

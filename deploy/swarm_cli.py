@@ -40,7 +40,7 @@ def _mode(p: argparse.ArgumentParser, required: bool = False) -> None:
     """--train or --eval; a child of `maic swarm` gives neither: its --plan says."""
     g = p.add_mutually_exclusive_group(required=required)
     g.add_argument("--train", action="store_true", help="train through the swarm (TrainConfig flags apply, but for the vectorized trainer's "
-                   "--nproc, --compile, --gradient-sum and the --horizon-min/--agents-min ranges)")
+                   "--nproc, --compile, --precision, --gradient-sum and the --horizon-min/--agents-min ranges)")
     g.add_argument("--eval", metavar="CHECKPOINT", default="", help="evaluate a checkpoint through the swarm")
 
 
@@ -115,6 +115,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
             raise ValueError("--horizon-min/--agents-min: a swarm trains with its N agent processes and one T; "
                              "train on a range with `maic train`, then run the checkpoint here with --eval")
         engine = [flag for flag, on in (("--nproc", cfg.nproc > 1), ("--compile", cfg.compile),
+                                        ("--precision", cfg.precision != "float32"),
                                         ("--gradient-sum", cfg.gradient_sum != "auto")) if on]
         if engine:
             raise ValueError(f"{'/'.join(engine)}: options of `maic train`'s vectorized trainer; the swarm's "

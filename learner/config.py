@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.config import DictConfig, ModelConfig, WorldConfig
+from agents.config import PRECISIONS, DictConfig, ModelConfig, WorldConfig
 from agents.graph import Graph, load_graph
 from agents.layouts import LAYOUTS, parse_layout
 from agents.sources import DATASETS, FILE_SOURCES
@@ -71,6 +71,7 @@ class TrainConfig(DictConfig):
     nproc: int = field(default=1, metadata={"help": "data-parallel processes sharing each batch (torch.distributed: gloo on cpu, nccl on cuda; torchrun sets its own)", "group": "training", "min": 1})
     gradient_sum: str = field(default="auto", metadata={"help": "how the --nproc processes sum gradients: shared-memory (one host: each writes its row, one barrier, each adds the rows), all-reduce (gloo/nccl), or auto (shared memory for CPU processes that all see /dev/shm, else all-reduce)", "group": "training", "choices": GRADIENT_SUMS})
     compile: bool = field(default=False, metadata={"help": "run the random walk's T steps through torch.compile (stage 1; inductor compiles once per batch shape at the start, ~40 s on 2 cores)", "group": "training"})
+    precision: str = field(default="float32", metadata={"help": "the random walks' (stage 1's) matrix products: float32, or bfloat16 (mixed: weights, LSTM states, optimizer and loss stay float32; 1.3x faster stage-1 updates with --compile on CPUs with AVX512-BF16 or AMX, docs/PERFORMANCE.md); stage 2 and evaluation run float32", "group": "training", "choices": PRECISIONS})
     out: str = field(default="runs/latest", metadata={"help": "run folder: checkpoints, metrics, figures", "group": "training"})
     progress: bool = field(default=True, metadata={"help": "show progress bars", "group": "training"})
     tensorboard: bool = field(default=False, metadata={"help": "also write TensorBoard scalars into OUT/tensorboard/ (the tensorboard extra)", "group": "training"})
@@ -155,6 +156,7 @@ def resumed(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
     saved.epochs_walk, saved.epochs_policy = cfg.epochs_walk, cfg.epochs_policy
     saved.progress, saved.out, saved.data_dir, saved.threads = cfg.progress, cfg.out, cfg.data_dir, cfg.threads
     saved.tensorboard, saved.nproc, saved.gradient_sum, saved.compile = cfg.tensorboard, cfg.nproc, cfg.gradient_sum, cfg.compile
+    saved.precision = cfg.precision  # a speed setting, as --compile: the checkpoint's weights are float32 either way
     return saved
 
 

@@ -20,6 +20,7 @@ from agents.data import ImageSet, load_configured
 from agents.draws import batch_draws
 from agents.graph import BUILTINS, Graph, is_builtin
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
+from agents.precision import products
 from learner import checkpoint, metrics
 from learner.adam import Adam
 from learner.augment import batch_images
@@ -128,11 +129,12 @@ def train_epoch(run: Run, opt: Adam, epoch: int, progress: bool = True, tb: Writ
             shifts = batch.shifts[mine] if batch.shifts is not None else None
             imgs, labs = batch_images(images, idx, shifts).to(cfg.device), labels[idx].to(cfg.device)
             # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
-            out = rollout(net, imgs, batch.poses0[mine].to(cfg.device), run.mix_for(N),
-                          wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), batch.policy,
-                          actions=acts, communicate=cfg.communicate, noise=noise, compile=cfg.compile)
-            r = reward(out.q_bar, labs, cfg.reward)
-            loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
+            with products(cfg.precision if stage == 1 else "float32", cfg.device):  # the forward; backward outside
+                out = rollout(net, imgs, batch.poses0[mine].to(cfg.device), run.mix_for(N),
+                              wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), batch.policy,
+                              actions=acts, communicate=cfg.communicate, noise=noise, compile=cfg.compile)
+                r = reward(out.q_bar, labs, cfg.reward)
+                loss = generalized_pg_loss(out.log_prob, r, cfg.baseline)
             if group.size > 1:
                 loss = loss * (n / B)  # the processes' losses sum to the batch's
             loss.backward()

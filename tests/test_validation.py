@@ -92,6 +92,8 @@ SWARM_CASES = [
     (["--horizon", "0"], "--horizon 0: must be at least 1"),
     (["--nproc", "2", "--compile"], "--nproc/--compile: options of `maic train`'s vectorized trainer"),
     (["--gradient-sum", "all-reduce"], "--gradient-sum: options of `maic train`'s vectorized trainer"),
+    (["--precision", "bfloat16"], "--precision: options of `maic train`'s vectorized trainer"),
+    (["--precision", "float16"], "--precision float16: choose one of float32, bfloat16"),
 ]
 
 
