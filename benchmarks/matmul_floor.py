@@ -6,7 +6,9 @@ plain implementation's; each product is then timed alone on random operands of t
 the cache, best of five loops, and the times are summed over the update's calls. No schedule of the same products
 runs faster on this core, so the sum bounds the update's time from below: set against the plain update's time,
 it says which speed-up an implementation that does these products could reach at all. The plain update's
-convolutions (mkldnn) are not matrix products and are left out of its floor. Prints one JSON line.
+convolutions (mkldnn) are not matrix products and are left out of its floor. With --precision bfloat16, maic's
+products are recorded and timed in the dtype its update gives them (the plain update's stay float32). Prints one
+JSON line.
 
     PYTHONPATH=benchmarks python benchmarks/matmul_floor.py --stage 1 --rollouts 4 --batch-size 32 --images mnist
 """
@@ -23,7 +25,8 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from deploy.flags import add_config_flags, config_from_args
 from train_throughput import IMAGES, OPTIONS, maic_update, plain_update
 
-Product = tuple[tuple[int, ...], tuple[int, ...], bool, bool]  # shapes of A and B, whether each is transposed in memory
+# shapes of A and B, whether each is transposed in memory, and their dtype (bfloat16 under --precision bfloat16)
+Product = tuple[tuple[int, ...], tuple[int, ...], bool, bool, torch.dtype]
 
 
 class Products(TorchDispatchMode):
@@ -37,17 +40,17 @@ class Products(TorchDispatchMode):
         name = func.__name__
         if name.startswith(("mm", "addmm")):
             a, b = (args[1], args[2]) if name.startswith("addmm") else (args[0], args[1])
-            self.calls[(tuple(a.shape), tuple(b.shape), a.stride(-1) != 1, b.stride(-1) != 1)] += 1
+            self.calls[(tuple(a.shape), tuple(b.shape), a.stride(-1) != 1, b.stride(-1) != 1, a.dtype)] += 1
         return func(*args, **(kwargs or {}))
 
 
-def operand(shape: tuple[int, ...], transposed: bool) -> torch.Tensor:
-    return torch.rand(shape[::-1]).t() if transposed else torch.rand(shape)
+def operand(shape: tuple[int, ...], transposed: bool, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    return torch.rand(shape[::-1], dtype=dtype).t() if transposed else torch.rand(shape, dtype=dtype)
 
 
 def seconds_of(product: Product, loops: int = 50) -> float:
     """Best of five loops of `loops` products, per product."""
-    a, b = operand(product[0], product[2]), operand(product[1], product[3])
+    a, b = operand(product[0], product[2], product[4]), operand(product[1], product[3], product[4])
     for _ in range(10):
         a @ b
     best = float("inf")
@@ -69,7 +72,7 @@ def main() -> None:
     cfg = config_from_args(args)
     torch.set_num_threads(max(1, cfg.threads or 1))
     row = {"stage": args.stage, "policy_trains": cfg.policy_trains, "images": args.images, "init": args.init or None,
-           "batch_size": cfg.batch_size, "rollouts": cfg.rollouts, "threads": torch.get_num_threads(),
+           "batch_size": cfg.batch_size, "rollouts": cfg.rollouts, "threads": torch.get_num_threads(), "precision": cfg.precision,
            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     for name, update in (("maic", maic_update(cfg, args.stage, images=args.images, init=args.init)),
                          ("plain", plain_update(cfg, args.stage, args.images, args.init))):

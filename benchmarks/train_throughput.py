@@ -38,10 +38,9 @@ from learner.rollout import rollout
 from learner.config import TrainConfig
 from learner.distributed import SINGLE, Group, from_environment
 from learner.launch import launch
-from learner.train import make_optimizer, prepare
+from learner.train import forward_precision, make_optimizer, prepare
 from agents.data import ImageSet, load_configured
 from agents.net import AgentNet
-from agents.precision import products
 
 OPTIONS = ("agents", "graph", "window", "stride", "horizon", "rollouts", "batch_size", "layout", "hidden", "message",
            "conv1", "conv2", "reward", "threads", "device", "seed", "policy_trains", "data_dir", "gradient_sum", "compile",
@@ -144,7 +143,7 @@ def maic_step(cfg, net: AgentNet, opt, stage: int, mix: torch.Tensor, group: Gro
         draws = batch_draws(policy, cfg.seed, next(slot), N, T - 1, B, R, net.cfg.actions, cfg.device)[:, mine]
         acts = draws if policy == "uniform" else None
         noise = draws if policy == "sample" else None
-        with products(cfg.precision if stage == 1 else "float32", cfg.device):
+        with forward_precision(cfg, stage):
             out = rollout(net, images, p0, mix, wcfg, policy, actions=acts, noise=noise, compile=cfg.compile)
             loss = generalized_pg_loss(out.log_prob, reward(out.q_bar, labels, cfg.reward), cfg.baseline)
         opt.zero_grad(set_to_none=True)

@@ -76,6 +76,12 @@ def prepare(cfg: TrainConfig, train_set: ImageSet | None = None, test_set: Image
     return Run(cfg, train_set, test_set, graph, graph.mix_matrix().to(cfg.device), net)
 
 
+def forward_precision(cfg: TrainConfig, stage: int):
+    """The context of an update's forward: --precision in stage 1; stage 2 is float32 always, since its two-pass
+    episode (learner/sampled.py) and its recomputed percepts (learner/sampled_all.py) need their passes alike."""
+    return products(cfg.precision if stage == 1 else "float32", cfg.device)
+
+
 def make_optimizer(net: AgentNet, stage: int, cfg: TrainConfig) -> Adam:
     """Adam over the stage's modules; the others are frozen (requires_grad off). Stage 2 trains
     the decision modules alone, or every module with --policy-trains all."""
@@ -129,7 +135,7 @@ def train_epoch(run: Run, opt: Adam, epoch: int, progress: bool = True, tb: Writ
             shifts = batch.shifts[mine] if batch.shifts is not None else None
             imgs, labs = batch_images(images, idx, shifts).to(cfg.device), labels[idx].to(cfg.device)
             # --horizon-min / --agents-min: this batch's T and N (weights are shared, so any N runs)
-            with products(cfg.precision if stage == 1 else "float32", cfg.device):  # the forward; backward outside
+            with forward_precision(cfg, stage):  # the forward; the backward runs outside
                 out = rollout(net, imgs, batch.poses0[mine].to(cfg.device), run.mix_for(N),
                               wcfg if T == wcfg.horizon else replace(wcfg, horizon=T), batch.policy,
                               actions=acts, communicate=cfg.communicate, noise=noise, compile=cfg.compile)

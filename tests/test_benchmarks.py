@@ -213,9 +213,13 @@ def test_matmul_floor_counts_products_by_shape_and_layout():
         a @ b
         torch.addmm(torch.zeros(3), c.t(), torch.rand(3, 4).t())  # both operands transposed in memory
         torch.nn.functional.linear(a, torch.rand(4, 3))  # a weight (out, in): read transposed
-    assert products.calls == {((5, 3), (3, 4), False, False): 2, ((5, 4), (4, 3), True, True): 1,
-                              ((5, 3), (3, 4), False, True): 1}
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            a @ b
+    f32, bf16 = torch.float32, torch.bfloat16
+    assert products.calls == {((5, 3), (3, 4), False, False, f32): 2, ((5, 4), (4, 3), True, True, f32): 1,
+                              ((5, 3), (3, 4), False, True, f32): 1, ((5, 3), (3, 4), False, False, bf16): 1}
     assert operand((5, 3), True).shape == (5, 3) and operand((5, 3), True).stride() == (1, 5)
+    assert operand((5, 3), False, bf16).dtype == bf16
 
 
 @pytest.mark.slow
