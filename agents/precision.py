@@ -33,6 +33,16 @@ def products(precision: str, device: torch.device | str):
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 
 
+def native(device: torch.device | str) -> bool:
+    """Whether `device` multiplies bfloat16 in hardware: a CUDA device that says so, or a CPU with AVX512-BF16 or
+    AMX (oneDNN's own check). Elsewhere --precision bfloat16 still computes the same, without its speed-up."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None) if device.type == "cpu" else None
+    return bool(check()) if check is not None else False
+
+
 def active(device: torch.device) -> bool:
     return torch.is_autocast_enabled(device.type)
 

@@ -8,6 +8,7 @@ uninterrupted run would, and a swarm's agents draw the very moves this trainer d
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -20,7 +21,7 @@ from agents.data import ImageSet, load_configured
 from agents.draws import batch_draws
 from agents.graph import BUILTINS, Graph, is_builtin
 from agents.net import DECISION_MODULES, PERCEPTION_MODULES, AgentNet
-from agents.precision import products
+from agents.precision import native, products
 from learner import checkpoint, metrics
 from learner.adam import Adam
 from learner.augment import batch_images
@@ -219,6 +220,9 @@ def train(
     if state is not None:  # the optimizer state only fits the stage it was saved in
         checkpoint.restore(state, run.net, opt if state["stage"] == stage_of(cfg, start_epoch) else None,
                            log if main else None)
+    if main and cfg.precision == "bfloat16" and not native(cfg.device):
+        print(f"maic train: --precision bfloat16 on {cfg.device}, which has no bfloat16 products in hardware: stage 1 "
+              "computes the same but may run slower than in float32", file=sys.stderr)
     path = last
     tb = open_writer(cfg.tensorboard and main, out)
     tb.step = start_epoch * -(-len(run.train_set) // cfg.batch_size)  # updates before this epoch (resume)

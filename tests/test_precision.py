@@ -13,7 +13,7 @@ from agents.net import AgentNet
 from agents.swarm_config import ConfigError
 from learner.config import TrainConfig
 from learner.rollout import rollout, uniform_actions
-from learner.train import make_optimizer, prepare, train_epoch
+from learner.train import make_optimizer, prepare, train, train_epoch
 
 H = W = 12
 MODEL = ModelConfig(window=4, channels=1, image_height=H, image_width=W, hidden=16, message=4, classes=4, conv1=4, conv2=4)
@@ -106,8 +106,9 @@ def test_compiled_bfloat16_walk_matches_eager_bfloat16():
 
 
 def _tiny(tmp_path, **kw) -> TrainConfig:
-    return TrainConfig(agents=2, window=4, horizon=4, rollouts=2, batch_size=16, hidden=16, message=4, conv1=4, conv2=4,
-                       epochs_walk=1, epochs_policy=1, eval_batch=64, progress=False, out=str(tmp_path), **kw)
+    base = dict(agents=2, window=4, horizon=4, rollouts=2, batch_size=16, hidden=16, message=4, conv1=4, conv2=4,
+                epochs_walk=1, epochs_policy=1, eval_batch=64, progress=False, out=str(tmp_path))
+    return TrainConfig(**{**base, **kw})
 
 
 @pytest.mark.parametrize("stage", [1, 2])
@@ -132,3 +133,15 @@ def test_an_unknown_precision_is_refused():
         TrainConfig(precision="float16").validate()
     with pytest.raises(ValueError, match="float16"):
         precision.products("float16", "cpu")
+
+
+def test_training_says_so_where_the_device_has_no_bfloat16_products(make_images, tmp_path, monkeypatch, capsys):
+    import learner.train as train_module
+
+    assert isinstance(precision.native("cpu"), bool)
+    for has, chosen in ((True, "bfloat16"), (False, "float32"), (False, "bfloat16")):
+        monkeypatch.setattr(train_module, "native", lambda device, has=has: has)
+        cfg = _tiny(tmp_path / f"{has}{chosen}", precision=chosen, epochs_policy=0)
+        train(cfg, run=prepare(cfg, make_images(16, seed=1), make_images(8, seed=2)), plot=False)
+        said = "no bfloat16 products in hardware" in capsys.readouterr().err
+        assert said == (not has and chosen == "bfloat16")
