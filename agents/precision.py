@@ -2,7 +2,7 @@
 
 Under `products("bfloat16", device)` torch.autocast runs matmuls, addmm and linear layers on bfloat16 inputs with
 float32 accumulation; the parameters, the LSTM cell states, the optimizer and the loss stay float32. On a CPU with
-AVX512-BF16 (these VMs) a bfloat16 product of the update's shapes runs 3-4x faster than float32's (85 against
+AVX512-BF16 (this project's VM, 2026-12-25) a bfloat16 product of the update's shapes runs 3-4x faster than float32's (85 against
 260-370 GFLOP/s, one thread), but a small one (K or N ≤ 64) slower, ~15 µs a call more than it saves, and oneDNN
 builds a kernel per new shape (1-2 ms each). So two rules, both measured (docs/PERFORMANCE.md):
 
@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from agents.config import PRECISIONS
+
 ROW_BUCKET = 64  # perceived rows are padded to a multiple of this under autocast
 
 

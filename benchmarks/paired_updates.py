@@ -42,8 +42,8 @@ def main() -> None:
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="time updates by the wall clock or by this process's CPU time (shared machines)")
     parser.add_argument("--plain-precision", choices=PRECISIONS, default="float32",
-                        help="run the plain update's forward under this precision's autocast (agents/precision.products): "
-                             "what mixed precision alone gives a plain implementation")
+                        help="run the plain update under this precision's autocast (agents/precision.products; all of it, "
+                             "one call): what mixed precision alone gives a plain implementation")
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     cfg = config_from_args(args)
