@@ -145,3 +145,11 @@ def test_training_says_so_where_the_device_has_no_bfloat16_products(make_images,
         train(cfg, run=prepare(cfg, make_images(16, seed=1), make_images(8, seed=2)), plot=False)
         said = "no bfloat16 products in hardware" in capsys.readouterr().err
         assert said == (not has and chosen == "bfloat16")
+
+
+def test_a_resume_takes_the_precision_given_now_as_compile():
+    from learner.config import resumed
+
+    saved = {"config": TrainConfig(precision="bfloat16", compile=True, seed=7).to_dict()}
+    now = resumed(TrainConfig(precision="float32", seed=1), saved)
+    assert now.precision == "float32" and not now.compile and now.seed == 7  # speed settings now's, the run's identity saved
