@@ -32,8 +32,7 @@ from agents.net import AgentNet
 from deploy.flags import add_config_flags, config_from_args
 from learner.config import TrainConfig
 from learner.evaluate import evaluate
-from learner.schedule import learning_rate
-from learner.train import make_optimizer
+from learner.train import make_optimizer, set_learning_rate
 from train_throughput import OPTIONS, as_maic, maic_step, mnist_train, plain_net, trained_net
 
 
@@ -106,8 +105,7 @@ def main() -> None:
         pick = orders[epoch][within * cfg.batch_size:][: cfg.batch_size]
         images, labels = train.images[pick], train.labels[pick]
         for opt in opts.values():
-            for group in opt.param_groups:
-                group["lr"] = learning_rate(cfg, epoch)
+            set_learning_rate(opt, cfg, epoch)
         for name, update in runs.items():
             t = clock()
             losses[name].append(update(images, labels, gens[name]))
