@@ -64,5 +64,5 @@ class Float32(nn.Sequential):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not active(x.device):
             return super().forward(x)
-        with torch.autocast(x.device.type, enabled=False):
+        with float32(x.device):
             return super().forward(x.float())
